@@ -1,0 +1,1 @@
+"""The `bmocap` command. Each module in this package registers one command group."""

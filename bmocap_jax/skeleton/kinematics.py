@@ -1,0 +1,173 @@
+"""Forward and inverse kinematics on the HumanML3D skeleton (pure jnp, any leading batch axes).
+
+A pose's rotations are stored per joint: entry 0 is the root rotation and entry k (k >= 1) is
+the local rotation of the bone that ends at joint k, relative to the accumulated rotation of
+`frame_parents[k]` (see `topology.rotation_parents`). The rest direction of bone k is
+`topology.RAW_OFFSETS[k]`, so the IK is "swing only": no twist is recovered.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bmocap_jax.skeleton import rotations as rot
+from bmocap_jax.skeleton import topology as topo
+
+Array = jax.Array
+
+UP = np.array([0.0, 1.0, 0.0], np.float32)
+FORWARD = np.array([0.0, 0.0, 1.0], np.float32)
+
+
+def bone_vectors(joints: Array, parents: Sequence[int] = topo.PARENTS) -> Array:
+    """(..., J, 3) -> (..., J, 3): joint minus parent joint; row 0 is zero."""
+    parent_idx = np.array([max(p, 0) for p in parents])
+    vec = joints - joints[..., parent_idx, :]
+    return vec.at[..., 0, :].set(0.0)
+
+
+def bone_lengths(joints: Array, parents: Sequence[int] = topo.PARENTS) -> Array:
+    """(..., J, 3) -> (..., J): length of the bone ending at each joint (0 for the root)."""
+    return jnp.linalg.norm(bone_vectors(joints, parents), axis=-1)
+
+
+def across_vector(joints: Array, face_joints: Sequence[int] = topo.FACE_JOINTS, quirk: bool = False) -> Array:
+    """Body 'across' (left-to-right) vector from hips and shoulders, (..., 3), not normalised.
+
+    face_joints are (right hip, left hip, right shoulder, left shoulder). With quirk=True the hip
+    term enters with the opposite sign, as in the reference per-frame IK (the released data).
+    """
+    r_hip, l_hip, r_sdr, l_sdr = face_joints
+    hips = joints[..., r_hip, :] - joints[..., l_hip, :]
+    if quirk:
+        hips = -hips
+    return hips + (joints[..., r_sdr, :] - joints[..., l_sdr, :])
+
+
+def forward_from_across(across: Array) -> Array:
+    """Unnormalised forward = up x unit(across) (its length is the horizontal part of across)."""
+    return rot.cross(jnp.broadcast_to(jnp.asarray(UP, across.dtype), across.shape), rot.normalize(across))
+
+
+def heading_from_forward(forward: Array) -> Array:
+    """Quaternion taking the (horizontal) forward direction onto +Z: world to heading frame."""
+    target = jnp.broadcast_to(jnp.asarray(FORWARD, forward.dtype), forward.shape)
+    return rot.qbetween(rot.normalize(forward), target)
+
+
+def global_bone_rotations(joints: Array, raw_offsets: Array = topo.RAW_OFFSETS) -> Array:
+    """(..., J, 3) -> (..., J, 4): for k >= 1 the minimal-arc rotation from the rest direction of
+    bone k onto its observed direction (entry 0 is identity)."""
+    vec = bone_vectors(joints)
+    rest = jnp.broadcast_to(jnp.asarray(raw_offsets, joints.dtype), vec.shape)
+    q = rot.qbetween(rest[..., 1:, :], rot.normalize(vec[..., 1:, :]))
+    ident = rot.identity_quat(q.shape[:-2] + (1,), q.dtype)
+    return jnp.concatenate([ident, q], axis=-2)
+
+
+def inverse_kinematics(
+    joints: Array,
+    root_rotation: Array,
+    frame_parents: Sequence[int] = topo.rotation_parents(False),
+    raw_offsets: Array = topo.RAW_OFFSETS,
+) -> Array:
+    """Joints (..., J, 3) and root rotations (..., 4) -> local rotations (..., J, 4).
+
+    Follows the reference loop: the accumulated rotation R of the frame parent is inverted,
+    local = inv(R) * global_k, and the child's accumulated rotation is R * local.
+    """
+    glob = global_bone_rotations(joints, raw_offsets)
+    num = joints.shape[-2]
+    acc = [None] * num
+    local = [None] * num
+    acc[0] = root_rotation
+    local[0] = root_rotation
+    for k in range(1, num):
+        parent_acc = acc[frame_parents[k]]
+        local[k] = rot.qmul(rot.qinv(parent_acc), glob[..., k, :])
+        acc[k] = rot.qmul(parent_acc, local[k])
+    return jnp.stack(local, axis=-2)
+
+
+def forward_kinematics(
+    local_rotations: Array,
+    root_position: Array,
+    offsets: Array = topo.TARGET_OFFSETS,
+    frame_parents: Sequence[int] = topo.rotation_parents(False),
+    parents: Sequence[int] = topo.PARENTS,
+    use_root_rotation: bool = True,
+) -> Array:
+    """Local rotations (..., J, 4) and root positions (..., 3) -> joints (..., J, 3).
+
+    offsets is (J, 3) or (..., J, 3): bone k's vector in the rest frame (length times rest direction).
+    """
+    num = local_rotations.shape[-2]
+    offsets = jnp.broadcast_to(jnp.asarray(offsets, local_rotations.dtype), local_rotations.shape[:-1] + (3,))
+    acc = [None] * num
+    pos = [None] * num
+    acc[0] = local_rotations[..., 0, :] if use_root_rotation else rot.identity_quat(
+        local_rotations.shape[:-2], local_rotations.dtype
+    )
+    pos[0] = root_position
+    for k in range(1, num):
+        acc[k] = rot.qmul(acc[frame_parents[k]], local_rotations[..., k, :])
+        pos[k] = rot.qrot(acc[k], offsets[..., k, :]) + pos[parents[k]]
+    return jnp.stack(pos, axis=-2)
+
+
+def forward_kinematics_matrices(
+    local_matrices: Array,
+    root_position: Array,
+    offsets: Array = topo.TARGET_OFFSETS,
+    frame_parents: Sequence[int] = topo.rotation_parents(False),
+    parents: Sequence[int] = topo.PARENTS,
+) -> Array:
+    """As `forward_kinematics`, with local rotation matrices (..., J, 3, 3)."""
+    num = local_matrices.shape[-3]
+    offsets = jnp.broadcast_to(jnp.asarray(offsets, local_matrices.dtype), local_matrices.shape[:-2] + (3,))
+    acc = [None] * num
+    pos = [None] * num
+    acc[0] = local_matrices[..., 0, :, :]
+    pos[0] = root_position
+    for k in range(1, num):
+        acc[k] = acc[frame_parents[k]] @ local_matrices[..., k, :, :]
+        pos[k] = jnp.einsum("...ij,...j->...i", acc[k], offsets[..., k, :]) + pos[parents[k]]
+    return jnp.stack(pos, axis=-2)
+
+
+def set_bone_lengths(joints: Array, lengths: Array, root_position: Array | None = None) -> Array:
+    """Keep every bone's direction and give it a new length (J,) or (..., J).
+
+    Equal (up to rounding) to IK followed by FK with offsets `lengths * RAW_OFFSETS`, which is
+    how the reference "uniform skeleton" step works; this direct form is cheaper and exact.
+    """
+    vec = bone_vectors(joints)
+    unit = rot.normalize(vec[..., 1:, :])
+    lengths = jnp.broadcast_to(jnp.asarray(lengths, joints.dtype), joints.shape[:-1])
+    new_vec = unit * lengths[..., 1:, None]
+    root = joints[..., 0, :] if root_position is None else root_position
+    pos = [root]
+    for k in range(1, joints.shape[-2]):
+        pos.append(pos[topo.PARENTS[k]] + new_vec[..., k - 1, :])
+    return jnp.stack(pos, axis=-2)
+
+
+def leg_length(lengths: Array) -> Array:
+    """The reference scale measure: the lengths of the bones ending at the right knee and ankle."""
+    a, b = topo.LEG_LENGTH_BONES
+    return lengths[..., a] + lengths[..., b]
+
+
+def uniform_skeleton(joints: Array, target_lengths: Array = topo.TARGET_BONE_LENGTHS) -> Array:
+    """The reference "uniform skeleton" step for one clip (T, J, 3).
+
+    Scale the root trajectory by target leg length / source leg length (frame 0), then rebuild
+    every frame with the target bone lengths, keeping bone directions.
+    """
+    src = bone_lengths(joints[0])
+    scale = leg_length(jnp.asarray(target_lengths, joints.dtype)) / leg_length(src)
+    return set_bone_lengths(joints, target_lengths, root_position=joints[:, 0] * scale)
