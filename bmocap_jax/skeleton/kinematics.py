@@ -25,6 +25,7 @@ FORWARD = np.array([0.0, 0.0, 1.0], np.float32)
 
 def bone_vectors(joints: Array, parents: Sequence[int] = topo.PARENTS) -> Array:
     """(..., J, 3) -> (..., J, 3): joint minus parent joint; row 0 is zero."""
+    joints = jnp.asarray(joints)
     parent_idx = np.array([max(p, 0) for p in parents])
     vec = joints - joints[..., parent_idx, :]
     return vec.at[..., 0, :].set(0.0)

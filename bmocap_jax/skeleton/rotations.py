@@ -42,7 +42,8 @@ def identity_quat(shape: tuple[int, ...] = (), dtype=jnp.float32) -> Array:
 
 
 def qmul(q: Array, r: Array) -> Array:
-    """Hamilton product q * r."""
+    """Hamilton product q * r (broadcasting over leading axes)."""
+    q, r = jnp.broadcast_arrays(q, r)
     w1, x1, y1, z1 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     w2, x2, y2, z2 = r[..., 0], r[..., 1], r[..., 2], r[..., 3]
     return jnp.stack(
@@ -82,6 +83,7 @@ def qbetween(a: Array, b: Array) -> Array:
     Scalar part |a||b| + a.b, vector part a x b, normalised (the reference formula). When a and b
     are opposite that formula is 0/0; we then return the half turn about an axis orthogonal to a.
     """
+    a, b = jnp.broadcast_arrays(a, b)
     v = _cross(a, b)
     w = jnp.sqrt(jnp.sum(a * a, -1, keepdims=True) * jnp.sum(b * b, -1, keepdims=True))
     w = w + jnp.sum(a * b, -1, keepdims=True)
@@ -174,13 +176,13 @@ def cont6d_to_quat(d6: Array) -> Array:
 
 def axis_angle_to_quat(aa: Array) -> Array:
     """Rotation vectors (..., 3) (axis times angle in radians) -> unit quaternions."""
-    angle = jnp.linalg.norm(aa, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    # sin(half)/angle with a Taylor branch near zero, so gradients stay finite.
-    small = angle < 1e-6
-    safe = jnp.where(small, 1.0, angle)
-    k = jnp.where(small, 0.5 - angle**2 / 48.0, jnp.sin(half) / safe)
-    return jnp.concatenate([jnp.cos(half), aa * k], axis=-1)
+    sq = jnp.sum(aa * aa, axis=-1, keepdims=True)
+    # Taylor branch near zero, written so that gradients stay finite there too.
+    small = sq < 1e-12
+    angle = jnp.sqrt(jnp.where(small, 1.0, sq))
+    w = jnp.where(small, 1.0 - sq / 8.0, jnp.cos(0.5 * angle))
+    k = jnp.where(small, 0.5 - sq / 48.0, jnp.sin(0.5 * angle) / angle)
+    return jnp.concatenate([w, aa * k], axis=-1)
 
 
 def quat_to_axis_angle(q: Array) -> Array:
@@ -201,6 +203,10 @@ def axis_angle_to_matrix(aa: Array) -> Array:
 def quat_about_axis(axis: Array, angle: Array) -> Array:
     """Quaternion for rotation by `angle` (radians) about unit `axis` (broadcasting)."""
     half = 0.5 * jnp.asarray(angle)[..., None]
+    axis = jnp.asarray(axis, half.dtype)
+    shape = jnp.broadcast_shapes(half.shape[:-1], axis.shape[:-1])
+    half = jnp.broadcast_to(half, shape + (1,))
+    axis = jnp.broadcast_to(axis, shape + (3,))
     return jnp.concatenate([jnp.cos(half), jnp.sin(half) * axis], axis=-1)
 
 
@@ -260,6 +266,8 @@ def quat_to_euler(q: Array, order: str) -> Array:
 def slerp(q0: Array, q1: Array, t: Array) -> Array:
     """Spherical linear interpolation along the shorter arc; t broadcasts against q[..., 0]."""
     t = jnp.asarray(t, q0.dtype)[..., None]
+    shape = jnp.broadcast_shapes(q0.shape, q1.shape, t.shape[:-1] + (4,))
+    q0, q1, t = jnp.broadcast_to(q0, shape), jnp.broadcast_to(q1, shape), jnp.broadcast_to(t, shape[:-1] + (1,))
     dot = jnp.sum(q0 * q1, axis=-1, keepdims=True)
     q1 = jnp.where(dot < 0, -q1, q1)
     dot = jnp.abs(dot)

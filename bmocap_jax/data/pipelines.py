@@ -1,0 +1,104 @@
+"""grain pipelines: random training windows (optionally a real:synthetic mixture) and padded
+whole-clip batches for evaluation.
+
+The window pipeline is: source -> seed -> shuffle -> repeat -> random window -> normalise, per
+source; sources are mixed by an exact proportional interleave (`MapDataset.mix`), then batched
+with `drop_remainder` so every batch has a static shape. Its iterator state is a small dict
+(checkpointed with the model), so a resumed run continues with the very next batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import grain
+import numpy as np
+
+from bmocap_jax.data.sources import FeatureClips, Normalize, RandomWindow, bucket_length, pad_clips
+from bmocap_jax.errors import ConfigError, DataError
+
+
+def parse_ratio(text: str) -> tuple[int, int]:
+    """'1:2' -> (1, 2): one real window per two synthetic on average; '1:0' is real only."""
+    try:
+        real, syn = (int(part) for part in text.split(":"))
+    except ValueError as exc:
+        raise ConfigError(f"ratio must look like REAL:SYNTHETIC, e.g. 1:2, got {text!r}") from exc
+    if real < 0 or syn < 0 or real + syn == 0:
+        raise ConfigError(f"ratio parts must be non-negative and not both zero, got {text!r}")
+    return real, syn
+
+
+def window_dataset(
+    clips: FeatureClips, window: int, seed: int, mean: np.ndarray, std: np.ndarray
+) -> grain.MapDataset:
+    """Infinite, reshuffled-per-epoch stream of normalised random windows from one source."""
+    if len(clips) == 0:
+        raise DataError(f"no clip has the {window} frames a training window needs")
+    short = [i for i, f in zip(clips.ids, clips.features) if f.shape[0] < window]
+    if short:
+        raise DataError(f"clips shorter than the window ({window} frames): {', '.join(short[:5])}")
+    return (
+        grain.MapDataset.source(clips)
+        .seed(seed)
+        .shuffle()
+        .repeat()
+        .random_map(RandomWindow(window))
+        .map(Normalize(np.asarray(mean, np.float32), np.asarray(std, np.float32)))
+    )
+
+
+def _strip(element: dict) -> dict:
+    return {"features": element["features"], "source": element["source"]}
+
+
+def training_batches(
+    real: FeatureClips,
+    synthetic: FeatureClips | None,
+    *,
+    ratio: tuple[int, int] = (1, 0),
+    batch_size: int,
+    window: int,
+    seed: int,
+    mean: np.ndarray,
+    std: np.ndarray,
+) -> grain.MapDataset:
+    """Batches {'features': (B, window, D), 'source': (B,)} mixing real and synthetic by ratio."""
+    real_weight, syn_weight = ratio
+    parts, weights = [], []
+    if real_weight > 0:
+        parts.append(window_dataset(real, window, seed, mean, std).map(_strip))
+        weights.append(real_weight)
+    if syn_weight > 0:
+        if synthetic is None or len(synthetic) == 0:
+            raise ConfigError(f"ratio {real_weight}:{syn_weight} asks for synthetic windows but no synthetic data was given")
+        parts.append(window_dataset(synthetic, window, seed + 1, mean, std).map(_strip))
+        weights.append(syn_weight)
+    mixed = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights=weights)
+    return mixed.batch(batch_size, drop_remainder=True)
+
+
+def iterate_padded(
+    features: Sequence[np.ndarray], batch_size: int, multiple: int = 4, bucket: int = 64
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Yield (padded (B, T, D), mask (B, T), indices (B,)) over clips in order.
+
+    Each clip is cropped to a multiple of `multiple` frames (the tokenizer's downsampling) and
+    padded to a bucketed length; the last batch is padded with empty rows (mask all False,
+    index -1) so every batch has the same batch size.
+    """
+    order = list(range(len(features)))
+    for start in range(0, len(order), batch_size):
+        idx = order[start : start + batch_size]
+        cropped = [features[i][: (features[i].shape[0] // multiple) * multiple] for i in idx]
+        if any(c.shape[0] == 0 for c in cropped):
+            raise DataError(f"a clip is shorter than {multiple} frames")
+        length = bucket_length(max(c.shape[0] for c in cropped), bucket)
+        padded, mask = pad_clips(cropped, length=length)
+        indices = np.array(idx, np.int32)
+        if len(idx) < batch_size:
+            extra = batch_size - len(idx)
+            padded = np.concatenate([padded, np.zeros((extra,) + padded.shape[1:], np.float32)])
+            mask = np.concatenate([mask, np.zeros((extra, mask.shape[1]), bool)])
+            indices = np.concatenate([indices, np.full((extra,), -1, np.int32)])
+        yield padded, mask, indices

@@ -1,0 +1,1 @@
+"""Training state, checkpointing, device meshes and logging shared by all trainers."""
