@@ -10,8 +10,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import jax
-import pytest
+# Tests compile many small programs: XLA's cheap-compile mode roughly halves the suite's time.
+# Set before jax is imported; subprocesses and notebook kernels inherit it.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -237,7 +237,9 @@ def _load_items(data_dir: Path, split: str, cfg: EvaluatorTrainConfig, required:
     return items, {c.id: c.features for c in result.clips}
 
 
-def prepare_training_data(data_dir: str | Path, cfg: EvaluatorTrainConfig, vocab: tm.Vocabulary | None = None) -> TrainingData:
+def prepare_training_data(
+    data_dir: str | Path, cfg: EvaluatorTrainConfig, vocab: tm.Vocabulary | None = None
+) -> TrainingData:
     data_dir = Path(data_dir)
     items, feats = _load_items(data_dir, cfg.split, cfg, required=True)
     if len(items) < cfg.batch_size:
@@ -367,7 +369,8 @@ class _Steps:
         self.model = settings.model
         m = self.model
         self.decoder = ev.MovementConvDecoder(m.dim_movement_enc_hidden, m.dim_pose)
-        self.encoder = ev.MovementConvEncoder(m.dim_movement_enc_hidden, m.dim_movement_latent, settings.movement_dropout)
+        self.encoder = ev.MovementConvEncoder(
+            m.dim_movement_enc_hidden, m.dim_movement_latent, settings.movement_dropout)
         self.tx_movement = optax.adam(settings.movement_lr)
         self.tx_text = optax.chain(optax.clip_by_global_norm(settings.grad_clip), optax.adam(settings.lr))
         self.tx_motion = optax.chain(optax.clip_by_global_norm(settings.grad_clip), optax.adam(settings.lr))
@@ -419,8 +422,10 @@ class _Steps:
         variables = {"params": params["evaluator"]}
         movements = jax.lax.stop_gradient(
             self.model.apply(variables, batch["motion"], method=ev.TextMotionEvaluator.movements))
-        motion_emb = self.model.apply(variables, movements, batch["length"], method=ev.TextMotionEvaluator.embed_movements)
-        text_emb = self.model.apply(variables, word_vecs, pos, batch["sent_len"], method=ev.TextMotionEvaluator.embed_texts)
+        motion_emb = self.model.apply(
+            variables, movements, batch["length"], method=ev.TextMotionEvaluator.embed_movements)
+        text_emb = self.model.apply(
+            variables, word_vecs, pos, batch["sent_len"], method=ev.TextMotionEvaluator.embed_texts)
         loss, logs = contrastive_loss(text_emb, motion_emb, batch["shift"], self.s.margin)
         return loss, (logs, text_emb, motion_emb)
 
@@ -430,31 +435,39 @@ class _Steps:
         def loss_fn(text, motion):
             return self._match_forward(_merge_match_params(state.params, text, motion), batch, glove)
 
-        (loss, (logs, _, _)), (g_text, g_motion) = jax.value_and_grad(loss_fn, argnums=(0, 1), has_aux=True)(text, motion)
+        grad_fn = jax.value_and_grad(loss_fn, argnums=(0, 1), has_aux=True)
+        (loss, (logs, _, _)), (g_text, g_motion) = grad_fn(text, motion)
         u_text, o_text = self.tx_text.update(g_text, state.opt_state["text"], text)
         u_motion, o_motion = self.tx_motion.update(g_motion, state.opt_state["motion"], motion)
-        params = _merge_match_params(state.params, optax.apply_updates(text, u_text), optax.apply_updates(motion, u_motion))
+        params = _merge_match_params(
+            state.params, optax.apply_updates(text, u_text), optax.apply_updates(motion, u_motion))
         opt_state = dict(state.opt_state, text=o_text, motion=o_motion)
         logs = dict(logs, loss=loss, grad_norm_text=optax.tree.norm(g_text), grad_norm_motion=optax.tree.norm(g_motion))
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), logs
 
 
+EVAL_BATCH = 32  # R-precision batches of the protocol, whatever the training batch size
+
+
 def validate(steps: _Steps, state: TrainState, data: TrainingData, cfg: EvaluatorTrainConfig, seed: int) -> dict:
-    """Validation loss and R-precision on fixed batches of the validation items (train items if none)."""
-    items = data.val_items if len(data.val_items) >= cfg.batch_size else data.items
+    """Validation loss and R-precision (batches of 32) on fixed validation items (train items if
+    the validation split has fewer than 32); {} when neither has 32 items."""
+    items = data.val_items if len(data.val_items) >= EVAL_BATCH else data.items
+    if len(items) < EVAL_BATCH:
+        return {}
     glove = None if data.glove_vectors is None else jnp.asarray(data.glove_vectors)
-    n_batches = max(1, min(cfg.eval_batches, len(items) // cfg.batch_size))
+    n_batches = max(1, min(cfg.eval_batches, len(items) // EVAL_BATCH))
     order = np.random.default_rng([seed, rngs.stream_id("eval")]).permutation(len(items))
     losses, texts, motions = [], [], []
     for b in range(n_batches):
-        idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+        idx = order[b * EVAL_BATCH : (b + 1) * EVAL_BATCH]
         batch = contrastive_batch(data, cfg, seed, b, items=items, indices=idx)
         loss, (_, t, m) = steps.match_eval(state.params, batch, glove)
         losses.append(float(loss))
         texts.append(np.asarray(t))
         motions.append(np.asarray(m))
     t, m = np.concatenate(texts), np.concatenate(motions)
-    rp = metrics.r_precision(t, m, cfg.batch_size, 3)
+    rp = metrics.r_precision(t, m, EVAL_BATCH, 3)
     return {"val_loss": float(np.mean(losses)), "val_top1": float(rp[0]), "val_top3": float(rp[2]),
             "val_mm_dist": metrics.mm_dist(t, m), "val_split": "val" if items is data.val_items else "train"}
 
@@ -474,7 +487,8 @@ def _check_resume(saved: dict, cfg: EvaluatorTrainConfig, where: Path) -> None:
     for name in ("model", "text", "glove_dir", "min_word_count", "split", "feat_bias", "movement_steps"):
         if getattr(old, name) != getattr(cfg, name):
             raise ConfigError(
-                f"{where}: the checkpoint was trained with {name} = {getattr(old, name)!r}, now {getattr(cfg, name)!r}; "
+                f"{where}: the checkpoint was trained with {name} = {getattr(old, name)!r}, "
+                f"now {getattr(cfg, name)!r}; "
                 "use a new --workdir (only steps and bookkeeping may change on resume)"
             )
 
@@ -532,7 +546,8 @@ def train_evaluator(
                 bar.set_postfix(stage=stage, loss=f"{record['loss']:.4f}")
             if stage == "match" and (done % cfg.eval_every == 0 or done == total):
                 last = validate(steps, state, data, cfg, seed)
-                log.log({"step": done, "stage": "val", **last})
+                if last:
+                    log.log({"step": done, "stage": "val", **last})
             if done % cfg.save_every == 0 or done == total:
                 ckpt.save(done, state, {"step": done}, config_dict)
     ckpt.close()

@@ -69,12 +69,18 @@ def test_restoring_dropped_frame_closes_the_gap(samples):
         np.testing.assert_allclose(ours, feats, atol=1e-5)
 
 
+def _padded(joints, n=200):
+    return np.concatenate([joints, np.repeat(joints[-1:], n - len(joints), 0)])
+
+
 def test_jax_encoder_matches_independent_numpy(samples):
     clips = [j for j, _ in samples.values()] + [toy.make_clip(5, i).joints for i in range(0, 14, 3)]
-    for joints in clips:
+    for joints in clips:  # one padded shape: one compile
         expected = ref.encode(joints, topo.TARGET_BONE_LENGTHS.astype(np.float64))
-        np.testing.assert_allclose(codec.encode(joints), expected, atol=2e-4)
-        np.testing.assert_allclose(codec.decode(expected.astype(np.float32)), ref.decode(expected), atol=1e-5)
+        ours = np.asarray(codec.encode(_padded(joints), length=len(joints)))[: len(joints) - 1]
+        np.testing.assert_allclose(ours, expected, atol=2e-4)
+        decoded = np.asarray(codec.decode(np.pad(expected.astype(np.float32), ((0, 199 - len(expected)), (0, 0)))))
+        np.testing.assert_allclose(decoded[: len(expected)], ref.decode(expected), atol=1e-5)
 
 
 def test_padded_batch_equals_single_clips(samples):
@@ -125,16 +131,16 @@ def test_reference_mode_quirks_and_corrected_mode():
     ref_feats = np.asarray(codec.encode(joints, mode="reference"))
     cor_feats = np.asarray(codec.encode(joints, mode="corrected"))
     step = 2 * np.pi * 1.5 / 159 / 2  # half the per-frame yaw
-    # corrected: constant yaw rate, no first-row jump, and exact reconstruction of the spin
-    np.testing.assert_allclose(np.abs(cor_feats[:, 0]), step, rtol=0.02)
-    recon = np.asarray(codec.decode(cor_feats))
-    canon = np.asarray(codec.canonicalize(jnp.asarray(joints), "corrected"))[:-1]
-    np.testing.assert_allclose(recon, canon, atol=1e-3)
-    # reference: the yaw rate flips sign for a frame each time the heading passes 180 degrees
+    # corrected: the true yaw rate away from the smoothing edges, and an exact reconstruction
+    np.testing.assert_allclose(np.abs(cor_feats[60:100, 0]), step, rtol=0.01)
+    cor_canon = np.asarray(codec.canonicalize(jnp.asarray(joints), "corrected"))[:-1]
+    np.testing.assert_allclose(codec.decode(cor_feats), cor_canon, atol=1e-5)
+    # reference: the yaw rate flips sign for a frame each time the heading passes 180 degrees,
+    # so the decoded trajectory drifts from the motion it came from
     signs = np.sign(ref_feats[1:, 0])
     assert (signs != np.median(signs)).sum() >= 1
-    # ... and row 0 carries the identity-to-smoothed-heading jump on real data
-    assert abs(ref_feats[0, 0]) > 0
+    ref_canon = np.asarray(codec.canonicalize(jnp.asarray(joints), "reference"))[:-1]
+    assert np.abs(np.asarray(codec.decode(ref_feats)) - ref_canon).max() > 1e-2
 
 
 def test_first_row_jump_only_in_reference_mode(samples):

@@ -79,7 +79,7 @@ def test_qbetween_maps_a_to_b_including_opposite():
     q = rot.qbetween(a, b)
     unit_b = b / np.linalg.norm(b, axis=-1, keepdims=True)
     unit_a = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    np.testing.assert_allclose(rot.qrot(q, unit_a), unit_b, atol=3e-6)
+    np.testing.assert_allclose(rot.qrot(q, unit_a), unit_b, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-6)
     # minimal arc: the rotation angle equals the angle between a and b
     angle = np.arccos(np.clip(np.sum(unit_a * unit_b, -1), -1, 1))

@@ -1,0 +1,348 @@
+"""Official T2M evaluator weights (finest.tar) -> Flax params, and the torch-free evaluator format.
+
+The official checkpoint `checkpoints/t2m/text_mot_match/model/finest.tar` holds the state dicts
+`movement_encoder`, `motion_encoder` and `text_encoder` (plus optimiser states, `epoch`, `iter`).
+`convert_state_dicts` maps them to `bmocap_jax.evaluation.evaluator.TextMotionEvaluator` params in
+pure numpy (Conv1d (out, in, k) -> kernel (k, in, out); Linear (out, in) -> kernel (in, out); GRU
+`weight_ih_l0` (3H, in) -> w_ih (in, 3H) with the gate order r | z | n kept; `hidden` (2, 1, H) ->
+(2, H)). Sizes are read from the tensors, then every name and shape is checked.
+
+An evaluator folder (what `save_evaluator` writes, for converted and for trained evaluators)::
+
+    evaluator.json          format, version, model sizes, text settings, provenance
+    params.safetensors      the three encoders' params ("text_encoder/gru/forward/w_ih", ...)
+    text.safetensors        word_vectors (V, dim_word): GloVe rows or the learned embedding
+    vocab.json              the V words, in row order
+    normalizer.safetensors  mean, std (D,) applied to features before the evaluator (optional)
+
+Reading it needs neither torch nor pickle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from bmocap_jax.configs.evaluator import EvaluatorModelConfig, model_config_from_dict
+from bmocap_jax.data import io
+from bmocap_jax.data.text_motion import Vocabulary, load_glove
+from bmocap_jax.errors import DataError
+from bmocap_jax.interop.torch_checkpoint import check_state_dict, load_torch_file, to_numpy_tree
+
+FORMAT = "bmocap-text-motion-evaluator"
+VERSION = 1
+STATE_KEYS = ("movement_encoder", "motion_encoder", "text_encoder")
+
+
+# --------------------------------------------------------------------------------------------
+# Names and shapes of the official state dicts
+
+
+def _gru_shapes(prefix: str, inp: int, h: int) -> dict[str, tuple[int, ...]]:
+    out = {}
+    for suffix in ("", "_reverse"):
+        out[f"{prefix}.weight_ih_l0{suffix}"] = (3 * h, inp)
+        out[f"{prefix}.weight_hh_l0{suffix}"] = (3 * h, h)
+        out[f"{prefix}.bias_ih_l0{suffix}"] = (3 * h,)
+        out[f"{prefix}.bias_hh_l0{suffix}"] = (3 * h,)
+    return out
+
+
+def _head_shapes(h: int, out: int) -> dict[str, tuple[int, ...]]:
+    return {
+        "output_net.0.weight": (h, 2 * h), "output_net.0.bias": (h,),
+        "output_net.1.weight": (h,), "output_net.1.bias": (h,),
+        "output_net.3.weight": (out, h), "output_net.3.bias": (out,),
+    }
+
+
+def expected_shapes(cfg: EvaluatorModelConfig = EvaluatorModelConfig()) -> dict[str, dict[str, tuple[int, ...]]]:
+    """Official state-dict names -> shapes for each of the three networks."""
+    mov_in, mh, ml = cfg.dim_pose - 4, cfg.dim_movement_enc_hidden, cfg.dim_movement_latent
+    movement = {
+        "main.0.weight": (mh, mov_in, 4), "main.0.bias": (mh,),
+        "main.3.weight": (ml, mh, 4), "main.3.bias": (ml,),
+        "out_net.weight": (ml, ml), "out_net.bias": (ml,),
+    }
+    h = cfg.dim_motion_hidden
+    motion = {"input_emb.weight": (h, ml), "input_emb.bias": (h,), "hidden": (2, 1, h),
+              **_gru_shapes("gru", h, h), **_head_shapes(h, cfg.dim_coemb_hidden)}
+    t = cfg.dim_text_hidden
+    text = {"pos_emb.weight": (cfg.dim_word, cfg.dim_pos_ohot), "pos_emb.bias": (cfg.dim_word,),
+            "input_emb.weight": (t, cfg.dim_word), "input_emb.bias": (t,), "hidden": (2, 1, t),
+            **_gru_shapes("gru", t, t), **_head_shapes(t, cfg.dim_coemb_hidden)}
+    return {"movement_encoder": movement, "motion_encoder": motion, "text_encoder": text}
+
+
+def infer_model_config(
+    states: Mapping[str, Mapping[str, np.ndarray]], where: str = "checkpoint"
+) -> EvaluatorModelConfig:
+    """Sizes read from the tensors (falls back to a full name/shape report when names are missing)."""
+    try:
+        mov, mot, txt = (states[k] for k in STATE_KEYS)
+        cfg = EvaluatorModelConfig(
+            dim_pose=int(mov["main.0.weight"].shape[1]) + 4,
+            dim_word=int(txt["pos_emb.weight"].shape[0]),
+            dim_pos_ohot=int(txt["pos_emb.weight"].shape[1]),
+            dim_movement_enc_hidden=int(mov["main.0.weight"].shape[0]),
+            dim_movement_latent=int(mov["main.3.weight"].shape[0]),
+            dim_text_hidden=int(txt["input_emb.weight"].shape[0]),
+            dim_motion_hidden=int(mot["input_emb.weight"].shape[0]),
+            dim_coemb_hidden=int(txt["output_net.3.weight"].shape[0]),
+        )
+    except (KeyError, IndexError, AttributeError):
+        shapes = expected_shapes()
+        for key in STATE_KEYS:
+            if key not in states:
+                raise DataError(f"{where}: no {key!r} state dict (found {sorted(states)})") from None
+            check_state_dict(dict(states[key]), shapes[key], f"{where} [{key}]")
+        raise
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------
+# Conversion
+
+
+def _linear(sd, name) -> dict:
+    return {"kernel": np.asarray(sd[f"{name}.weight"], np.float32).T.copy(),
+            "bias": np.asarray(sd[f"{name}.bias"], np.float32).copy()}
+
+
+def _gru(sd, prefix: str) -> dict:
+    out = {"hidden": np.asarray(sd["hidden"], np.float32)[:, 0, :].copy()}
+    for direction, suffix in (("forward", ""), ("backward", "_reverse")):
+        out[direction] = {
+            "w_ih": np.asarray(sd[f"{prefix}.weight_ih_l0{suffix}"], np.float32).T.copy(),
+            "w_hh": np.asarray(sd[f"{prefix}.weight_hh_l0{suffix}"], np.float32).T.copy(),
+            "b_ih": np.asarray(sd[f"{prefix}.bias_ih_l0{suffix}"], np.float32).copy(),
+            "b_hh": np.asarray(sd[f"{prefix}.bias_hh_l0{suffix}"], np.float32).copy(),
+        }
+    return out
+
+
+def _head(sd) -> dict:
+    return {
+        "linear_0": _linear(sd, "output_net.0"),
+        "norm": {"scale": np.asarray(sd["output_net.1.weight"], np.float32).copy(),
+                 "bias": np.asarray(sd["output_net.1.bias"], np.float32).copy()},
+        "linear_1": _linear(sd, "output_net.3"),
+    }
+
+
+def _conv(sd, name) -> dict:
+    return {"kernel": np.asarray(sd[f"{name}.weight"], np.float32).transpose(2, 1, 0).copy(),
+            "bias": np.asarray(sd[f"{name}.bias"], np.float32).copy()}
+
+
+def convert_state_dicts(
+    states: Mapping[str, Mapping[str, np.ndarray]], where: str = "checkpoint"
+) -> tuple[dict, EvaluatorModelConfig]:
+    """{'movement_encoder', 'motion_encoder', 'text_encoder'} torch state dicts (numpy) -> (params, sizes)."""
+    cfg = infer_model_config(states, where)
+    shapes = expected_shapes(cfg)
+    for key in STATE_KEYS:
+        check_state_dict(dict(states[key]), shapes[key], f"{where} [{key}]")
+    mov, mot, txt = (states[k] for k in STATE_KEYS)
+    params = {
+        "movement_encoder": {"conv_0": _conv(mov, "main.0"), "conv_1": _conv(mov, "main.3"),
+                             "out_net": _linear(mov, "out_net")},
+        "motion_encoder": {"input_emb": _linear(mot, "input_emb"), "gru": _gru(mot, "gru"),
+                           "output_net": _head(mot)},
+        "text_encoder": {"pos_emb": _linear(txt, "pos_emb"), "input_emb": _linear(txt, "input_emb"),
+                         "gru": _gru(txt, "gru"), "output_net": _head(txt)},
+    }
+    return params, cfg
+
+
+def load_official_checkpoint(path: str | Path) -> tuple[dict, EvaluatorModelConfig]:
+    """Read finest.tar (torch needed once) -> (Flax params, sizes)."""
+    obj = load_torch_file(path)
+    if not isinstance(obj, dict) or any(k not in obj for k in STATE_KEYS):
+        found = sorted(obj) if isinstance(obj, dict) else type(obj).__name__
+        raise DataError(
+            f"{path}: expected a dict with keys {list(STATE_KEYS)} (the T2M evaluator's finest.tar), found {found}"
+        )
+    states = {k: {n: v for n, v in to_numpy_tree(obj[k]).items() if isinstance(v, np.ndarray)} for k in STATE_KEYS}
+    return convert_state_dicts(states, str(path))
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# Torch-free evaluator folder
+
+
+def flatten(tree: Mapping, prefix: str = "") -> dict[str, np.ndarray]:
+    out = {}
+    for k, v in tree.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(flatten(v, name + "/"))
+        else:
+            out[name] = np.ascontiguousarray(np.asarray(v, np.float32))
+    return out
+
+
+def unflatten(flat: Mapping[str, np.ndarray]) -> dict:
+    tree: dict = {}
+    for name, v in flat.items():
+        node = tree
+        *parents, leaf = name.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return tree
+
+
+def _save_tensors(path: Path, tensors: dict[str, np.ndarray]) -> None:
+    from safetensors.numpy import save_file
+
+    with io.atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"format": FORMAT})
+
+
+def _load_tensors(path: Path) -> dict[str, np.ndarray]:
+    from safetensors.numpy import load_file
+
+    if not path.is_file():
+        raise DataError(f"{path}: file not found (an evaluator folder needs it)")
+    try:
+        return load_file(str(path))
+    except Exception as exc:  # noqa: BLE001
+        raise DataError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from exc
+
+
+@dataclasses.dataclass
+class EvaluatorFiles:
+    """Everything in an evaluator folder, as numpy."""
+
+    params: dict
+    model: EvaluatorModelConfig
+    vocab: Vocabulary
+    word_vectors: np.ndarray
+    mean: np.ndarray | None
+    std: np.ndarray | None
+    meta: dict
+
+
+def save_evaluator(
+    out_dir: str | Path,
+    params: Mapping,
+    model: EvaluatorModelConfig,
+    vocab: Vocabulary,
+    word_vectors: np.ndarray,
+    mean: np.ndarray | None = None,
+    std: np.ndarray | None = None,
+    text_kind: str = "glove",
+    max_text_len: int = 20,
+    max_motion_length: int = 196,
+    provenance: dict | None = None,
+) -> Path:
+    """Write an evaluator folder (each file atomically; evaluator.json last)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    word_vectors = np.asarray(word_vectors, np.float32)
+    if word_vectors.shape != (len(vocab), model.dim_word):
+        raise DataError(
+            f"word vectors {word_vectors.shape} do not match {len(vocab)} words x dim_word {model.dim_word}"
+        )
+    _save_tensors(out / "params.safetensors", flatten(params))
+    _save_tensors(out / "text.safetensors", {"word_vectors": word_vectors})
+    io.write_json(out / "vocab.json", list(vocab.words))
+    if mean is not None:
+        stats = {"mean": np.asarray(mean, np.float32), "std": np.asarray(std, np.float32)}
+        _save_tensors(out / "normalizer.safetensors", stats)
+    elif (out / "normalizer.safetensors").exists():
+        (out / "normalizer.safetensors").unlink()
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "model": dataclasses.asdict(model),
+        "text": {"kind": text_kind, "max_text_len": max_text_len, "num_words": len(vocab)},
+        "max_motion_length": max_motion_length,
+        "normalizer": mean is not None,
+        "provenance": provenance or {},
+    }
+    io.write_json(out / "evaluator.json", meta)
+    return out
+
+
+def read_evaluator(path: str | Path) -> EvaluatorFiles:
+    """Read an evaluator folder written by `save_evaluator`."""
+    path = Path(path)
+    meta_path = path / "evaluator.json"
+    if not meta_path.is_file():
+        raise DataError(
+            f"{path}: not an evaluator folder (no evaluator.json). Convert the official weights with "
+            "`bmocap evaluator convert` or train one with `bmocap evaluator train`."
+        )
+    meta = json.loads(meta_path.read_text())
+    if meta.get("format") != FORMAT or int(meta.get("version", 0)) > VERSION:
+        raise DataError(
+            f"{meta_path}: format {meta.get('format')!r} v{meta.get('version')} is not {FORMAT} v<={VERSION}"
+        )
+    model = model_config_from_dict(meta["model"])
+    params = unflatten(_load_tensors(path / "params.safetensors"))
+    words = json.loads((path / "vocab.json").read_text()) if (path / "vocab.json").is_file() else None
+    if words is None:
+        raise DataError(f"{path / 'vocab.json'}: file not found (an evaluator folder needs it)")
+    vectors = _load_tensors(path / "text.safetensors")["word_vectors"]
+    mean = std = None
+    if meta.get("normalizer"):
+        stats = _load_tensors(path / "normalizer.safetensors")
+        mean, std = stats["mean"], stats["std"]
+    return EvaluatorFiles(params, model, Vocabulary(tuple(words)), vectors, mean, std, meta)
+
+
+def _load_meta_stats(meta_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    out = []
+    for name in ("mean.npy", "std.npy"):
+        p = meta_dir / name
+        if not p.is_file():
+            p = meta_dir / name.capitalize()
+        if not p.is_file():
+            raise DataError(
+                f"{meta_dir}: no {name} (the evaluator's meta folder, e.g. checkpoints/t2m/Comp_v6_KLD01/meta)"
+            )
+        out.append(np.load(p, allow_pickle=False).astype(np.float32))
+    return out[0], out[1]
+
+
+def convert_official(
+    checkpoint: str | Path,
+    out_dir: str | Path,
+    glove_dir: str | Path,
+    meta_dir: str | Path | None = None,
+) -> Path:
+    """finest.tar + GloVe files (+ the meta mean/std) -> an evaluator folder usable without torch.
+
+    `meta_dir` holds the mean.npy/std.npy the official evaluator normalises with (shipped with the
+    evaluator download, e.g. checkpoints/t2m/Comp_v6_KLD01/meta; already scaled by feat_bias, so
+    used as they are). Without it the folder has no statistics and callers must pass features
+    normalised by themselves.
+    """
+    params, model = load_official_checkpoint(checkpoint)
+    vocab, vectors = load_glove(glove_dir)
+    if vectors.shape[1] != model.dim_word:
+        raise DataError(f"{glove_dir}: word vectors are {vectors.shape[1]}-d, the checkpoint expects {model.dim_word}")
+    mean = std = None
+    if meta_dir is not None:
+        mean, std = _load_meta_stats(Path(meta_dir))
+        if mean.shape != (model.dim_pose,) or std.shape != (model.dim_pose,):
+            raise DataError(f"{meta_dir}: mean/std shapes {mean.shape}/{std.shape}, expected ({model.dim_pose},)")
+    provenance = {"source": "official T2M evaluator", "checkpoint": Path(checkpoint).name,
+                  "checkpoint_sha256": file_sha256(checkpoint), "glove_dir": Path(glove_dir).name,
+                  "meta": None if meta_dir is None else str(Path(meta_dir).name)}
+    return save_evaluator(out_dir, params, model, vocab, vectors, mean, std, text_kind="glove", provenance=provenance)

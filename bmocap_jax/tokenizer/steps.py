@@ -1,0 +1,117 @@
+"""Pure training and evaluation steps of the tokenizer (jit them in the driver).
+
+Randomness: the quantizer's key for step s is fold_in(stream_key(seed, 'quantizer'), s), so a
+resumed run draws exactly what an uninterrupted one draws.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from bmocap_jax import rng
+from bmocap_jax.configs.tokenizer import LossConfig, ModelConfig, OptimConfig, QuantizerConfig
+from bmocap_jax.tokenizer.losses import vq_loss
+from bmocap_jax.tokenizer.model import VQVAE
+from bmocap_jax.training.state import TrainState
+
+Array = jax.Array
+
+
+def build_model(model: ModelConfig, quantizer: QuantizerConfig) -> VQVAE:
+    return VQVAE(**dataclasses.asdict(model), **dataclasses.asdict(quantizer))
+
+
+def learning_rate_schedule(cfg: OptimConfig):
+    """Linear warm-up to lr over `warmup_steps`, then x gamma at each milestone (MultiStepLR)."""
+    milestones = jnp.asarray(cfg.milestones or (2**31 - 1,), jnp.int32)
+
+    def schedule(step):
+        step = jnp.asarray(step, jnp.int32)
+        warm = jnp.minimum((step + 1).astype(jnp.float32) / max(cfg.warmup_steps, 1), 1.0)
+        decays = jnp.sum(step >= milestones)
+        return cfg.lr * warm * (cfg.gamma ** decays.astype(jnp.float32))
+
+    return schedule
+
+
+def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
+    """AdamW (torch defaults eps 1e-8) on the params only; the codebook is never optimised."""
+    return optax.adamw(learning_rate_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=1e-8, weight_decay=cfg.weight_decay)
+
+
+def init_state(model: VQVAE, tx: optax.GradientTransformation, seed: int, window: int) -> TrainState:
+    """Fresh state; the codebook is uninitialised until the first training batch."""
+    x = jnp.zeros((1, window, model.input_dim), jnp.float32)
+    variables = model.init({"params": rng.stream_key(seed, "params")}, x)
+    return TrainState.create(variables["params"], tx, {"codebook": variables["codebook"]})
+
+
+def window_weights(source: Array, loss: LossConfig) -> Array:
+    return jnp.where(source == 1, loss.synthetic_weight, loss.real_weight).astype(jnp.float32)
+
+
+def train_step(
+    state: TrainState,
+    batch: dict,
+    *,
+    model: VQVAE,
+    tx: optax.GradientTransformation,
+    loss: LossConfig,
+    seed: int,
+    schedule=None,
+) -> tuple[TrainState, dict]:
+    """One optimisation step on batch {'features': (B, T, D) normalised, 'source': (B,)}."""
+    x = batch["features"]
+    source = batch["source"]
+    weights = window_weights(source, loss)
+    key = jax.random.fold_in(rng.stream_key(seed, "quantizer"), state.step)
+
+    def loss_fn(params):
+        (recon, aux), updates = model.apply(
+            {"params": params, **state.collections}, x, train=True, step=state.step,
+            rngs={"quantizer": key}, mutable=["codebook"],
+        )
+        total, parts = vq_loss(recon, x, aux["commit_loss"], alpha=loss.alpha, beta=loss.beta,
+                               kind=loss.reconstruction, window_weights=weights)
+        return total, (parts, aux, updates)
+
+    (_, (parts, aux, updates)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    new_state = state.apply_gradients(grads, tx, collections={**state.collections, **updates})
+    per = parts.pop("recon_per_window")
+    is_syn = (source == 1).astype(jnp.float32)
+    metrics = {
+        **parts,
+        "perplexity": aux["perplexity"],
+        "batch_codes_used": aux["batch_codes_used"],
+        "utilization": aux["batch_codes_used"] / model.num_codes,
+        "active_codes": aux["active_codes"],
+        "dead_codes_reset": aux["dead_codes_reset"],
+        "recon_loss_real": jnp.sum(per * (1 - is_syn)) / jnp.maximum(jnp.sum(1 - is_syn), 1.0),
+        "recon_loss_synthetic": jnp.sum(per * is_syn) / jnp.maximum(jnp.sum(is_syn), 1.0),
+        "synthetic_share": jnp.mean(is_syn),
+        "lr": schedule(state.step) if schedule is not None else jnp.zeros((), jnp.float32),
+        "grad_norm": optax.tree.norm(grads),
+    }
+    return new_state, metrics
+
+
+@partial(jax.jit, static_argnames=("model",))
+def reconstruct(variables: dict, x: Array, mask: Array | None, model: VQVAE) -> tuple[Array, Array]:
+    """Eval-mode reconstruction (no codebook update): (recon (B, T, D), codes (B, T/4))."""
+    (recon, aux) = model.apply(variables, x, mask, train=False)
+    return recon, aux["codes"]
+
+
+@partial(jax.jit, static_argnames=("model",))
+def encode(variables: dict, x: Array, mask: Array | None, model: VQVAE) -> Array:
+    return model.apply(variables, x, mask, method=VQVAE.encode)
+
+
+@partial(jax.jit, static_argnames=("model",))
+def decode(variables: dict, codes: Array, mask: Array | None, model: VQVAE) -> Array:
+    return model.apply(variables, codes, mask, method=VQVAE.decode)

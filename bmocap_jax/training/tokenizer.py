@@ -1,0 +1,343 @@
+"""Training, evaluation and use of the tokenizer: the effectful driver around `tokenizer.steps`.
+
+A workdir holds `checkpoints/` (orbax: train state + normaliser, data-iterator state, config),
+`log.jsonl` (one line per logged step) and `run.json` (resolved config, seed, git commit,
+library versions). Resume order: this workdir's latest checkpoint, else `init_from` (another
+workdir, or a converted T2M-GPT folder: params and the whole codebook collection, so the
+codebook is not re-initialised), else from scratch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bmocap_jax.configs import base as config_base
+from bmocap_jax.configs.tokenizer import TokenizerConfig, config_from_dict
+from bmocap_jax.data import humanml3d as layout
+from bmocap_jax.data import pipelines
+from bmocap_jax.data.sources import FeatureClips
+from bmocap_jax.errors import ConfigError, DataError
+from bmocap_jax.features.normalization import Normalizer
+from bmocap_jax.tokenizer import steps
+from bmocap_jax.tokenizer.model import VQVAE
+from bmocap_jax.training import checkpointing, sharding
+from bmocap_jax.training.logging import JsonlLogger, read_jsonl, write_run_metadata
+from bmocap_jax.training.state import TrainState
+
+CHECKPOINTS = "checkpoints"
+LOG = "log.jsonl"
+# Config sections that define the model: a resumed or evaluated run must match them.
+MODEL_SECTIONS = ("model",)
+
+
+@dataclasses.dataclass
+class TrainingData:
+    real: FeatureClips
+    synthetic: FeatureClips | None
+    normalizer: Normalizer
+    report: dict
+
+
+def normalizer_for(root: Path, mode: str) -> Normalizer:
+    mean, std = layout.load_mean_std(root)
+    if mode == "dataset":
+        return Normalizer.create(mean, std)
+    if mode == "evaluator":
+        return Normalizer.evaluator_scaled(mean, std)
+    raise ConfigError(f"data.normalization must be 'dataset' or 'evaluator', got {mode!r}")
+
+
+def load_training_data(real_root: Path, synthetic_root: Path | None, cfg: TokenizerConfig) -> TrainingData:
+    """Clips long enough for a window from the real split and (optionally) the synthetic folder."""
+    window = cfg.data.window
+    real = layout.load_split(real_root, cfg.data.split, min_frames=window)
+    report = {"real": real.summary()}
+    syn_clips = None
+    ratio = pipelines.parse_ratio(cfg.data.ratio)
+    if synthetic_root is not None and ratio[1] > 0:
+        syn = layout.load_split(synthetic_root, cfg.data.synthetic_split, min_frames=window)
+        report["synthetic"] = syn.summary()
+        syn_clips = FeatureClips.from_clips(syn.clips, source=1, min_frames=window)
+    elif ratio[1] > 0:
+        raise ConfigError(f"ratio {cfg.data.ratio} needs synthetic data: pass --synthetic DIR (or --ratio 1:0)")
+    real_clips = FeatureClips.from_clips(real.clips, source=0, min_frames=window)
+    if len(real_clips) == 0 and ratio[0] > 0:
+        raise DataError(f"{real_root} [{cfg.data.split}]: no clip with at least {window} frames ({real.summary()})")
+    return TrainingData(real_clips, syn_clips, normalizer_for(real_root, cfg.data.normalization), report)
+
+
+def _batch_iterator(data: TrainingData, cfg: TokenizerConfig):
+    ds = pipelines.training_batches(
+        data.real, data.synthetic, ratio=pipelines.parse_ratio(cfg.data.ratio), batch_size=cfg.data.batch_size,
+        window=cfg.data.window, seed=cfg.run.seed, mean=np.asarray(data.normalizer.mean), std=np.asarray(data.normalizer.std),
+    )
+    return iter(ds.to_iter_dataset())
+
+
+def _checkpoint_tree(state: TrainState, normalizer: Normalizer) -> dict:
+    return {"train_state": state, "normalizer": normalizer}
+
+
+def _check_same_model(saved: dict, cfg: TokenizerConfig, where: str) -> None:
+    now = config_base.to_dict(cfg)
+    problems = [d for s in MODEL_SECTIONS for d in config_base.diff({s: saved.get(s, {})}, {s: now[s]})]
+    if problems:
+        raise ConfigError(f"{where}: the saved model config differs from the requested one: " + "; ".join(problems))
+
+
+class Tokenizer:
+    """A trained tokenizer: model, variables and normaliser, with jitted encode/decode."""
+
+    def __init__(self, model: VQVAE, variables: dict, normalizer: Normalizer, config: TokenizerConfig):
+        self.model = model
+        self.variables = variables
+        self.normalizer = normalizer
+        self.config = config
+
+    @property
+    def downsampling(self) -> int:
+        return self.model.downsampling
+
+    @property
+    def num_codes(self) -> int:
+        return self.model.num_codes
+
+    def encode(self, features: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """Unnormalised features (B, T, 263), T a multiple of 4 -> codes (B, T/4)."""
+        x = self.normalizer.normalize(jnp.asarray(features, jnp.float32))
+        return np.asarray(steps.encode(self.variables, x, None if mask is None else jnp.asarray(mask), self.model))
+
+    def decode(self, codes: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """Codes (B, L) -> unnormalised features (B, 4L, 263)."""
+        out = steps.decode(self.variables, jnp.asarray(codes, jnp.int32), None if mask is None else jnp.asarray(mask), self.model)
+        return np.asarray(self.normalizer.denormalize(out))
+
+    def reconstruct(self, features: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        x = self.normalizer.normalize(jnp.asarray(features, jnp.float32))
+        recon, codes = steps.reconstruct(self.variables, x, None if mask is None else jnp.asarray(mask), self.model)
+        return np.asarray(self.normalizer.denormalize(recon)), np.asarray(codes)
+
+
+def _abstract_tree(cfg: TokenizerConfig, mesh) -> dict:
+    model = steps.build_model(cfg.model, cfg.quantizer)
+    tx = steps.make_optimizer(cfg.optim)
+    shapes = jax.eval_shape(lambda: _checkpoint_tree(steps.init_state(model, tx, cfg.run.seed, cfg.data.window),
+                                                     Normalizer.identity(cfg.model.input_dim)))
+    return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
+
+
+def load_tokenizer(workdir: str | Path, step: int | None = None) -> Tokenizer:
+    """The tokenizer of a training workdir (latest checkpoint by default)."""
+    ckpt_dir = Path(workdir) / CHECKPOINTS
+    if not ckpt_dir.is_dir():
+        raise DataError(f"{workdir}: no tokenizer checkpoints (expected {ckpt_dir}); train with 'bmocap tokenizer train'")
+    with checkpointing.Checkpointer(ckpt_dir) as ckpt:
+        cfg = config_from_dict(ckpt.read_config(step))
+        tree, _, _ = ckpt.restore(_abstract_tree(cfg, sharding.make_mesh(1)), step)
+    state: TrainState = tree["train_state"]
+    if not bool(state.collections["codebook"]["quantizer"]["initialized"]):
+        raise DataError(f"{workdir}: the checkpoint's codebook was never initialised (no training step ran)")
+    model = steps.build_model(cfg.model, cfg.quantizer)
+    return Tokenizer(model, state.variables(), tree["normalizer"], cfg)
+
+
+def _init_from(path: Path, state: TrainState, cfg: TokenizerConfig) -> tuple[TrainState, Normalizer | None]:
+    """Params and codebook from another workdir (fresh optimiser and step 0)."""
+    other = load_tokenizer(path)
+    _check_same_model(config_base.to_dict(other.config), cfg, str(path))
+    params = other.variables["params"]
+    collections = {"codebook": other.variables["codebook"]}
+    return state.replace(params=params, collections=collections), other.normalizer
+
+
+def train(
+    cfg: TokenizerConfig,
+    workdir: str | Path,
+    real_root: str | Path,
+    synthetic_root: str | Path | None = None,
+    *,
+    init_from: str | Path | None = None,
+    progress: bool = True,
+    max_steps: int | None = None,
+) -> dict:
+    """Train (or resume) a tokenizer; returns the last logged metrics and run facts.
+
+    `max_steps` stops early (the schedule still follows cfg.run.steps) - used to test resuming.
+    """
+    from tqdm import tqdm
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    data = load_training_data(Path(real_root), None if synthetic_root is None else Path(synthetic_root), cfg)
+    n_dev = cfg.run.devices or jax.device_count()
+    mesh = sharding.make_mesh(n_dev)
+    if cfg.data.batch_size % n_dev:
+        raise ConfigError(f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices")
+    model = steps.build_model(cfg.model, cfg.quantizer)
+    tx = steps.make_optimizer(cfg.optim)
+    schedule = steps.learning_rate_schedule(cfg.optim)
+    repl, batch_sh = sharding.replicated(mesh), sharding.batch_sharded(mesh)
+
+    ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
+    iterator = _batch_iterator(data, cfg)
+    start = ckpt.latest_step()
+    if start is not None:
+        saved = ckpt.read_config(start)
+        _check_same_model(saved, cfg, str(workdir))
+        tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)
+        state, normalizer = tree["train_state"], tree["normalizer"]
+        iterator.set_state(data_state)
+        resumed_from = f"{workdir} step {start}"
+    else:
+        state = steps.init_state(model, tx, cfg.run.seed, cfg.data.window)
+        normalizer = data.normalizer
+        resumed_from = None
+        if init_from is not None:
+            state, other_norm = _init_from(Path(init_from), state, cfg)
+            resumed_from = f"init from {init_from}"
+        start = 0
+    data_norm = data.normalizer
+    if not np.allclose(np.asarray(normalizer.mean), np.asarray(data_norm.mean)) and start > 0:
+        raise ConfigError(f"{workdir}: the dataset's Mean/Std differ from those the run started with")
+    state = jax.device_put(state, repl)
+    write_run_metadata(workdir, {"tokenizer": config_base.to_dict(cfg), "real": str(real_root),
+                                 "synthetic": None if synthetic_root is None else str(synthetic_root),
+                                 "init_from": None if init_from is None else str(init_from)}, cfg.run.seed)
+    _truncate_log(workdir / LOG, start)
+
+    step_fn = jax.jit(
+        partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=cfg.run.seed, schedule=schedule),
+        in_shardings=(repl, batch_sh), out_shardings=(repl, repl), donate_argnums=0,
+    )
+    config_dict = config_base.to_dict(cfg)
+    end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
+    last: dict = {}
+    t0 = time.perf_counter()
+    with JsonlLogger(workdir / LOG) as log:
+        bar = tqdm(range(start, end), desc="tokenizer", disable=not progress, initial=start, total=end)
+        for step in bar:
+            batch = next(iterator)
+            batch = sharding.put_batch({"features": batch["features"], "source": batch["source"]}, mesh)
+            state, metrics = step_fn(state, batch)
+            if n_dev > 1:
+                jax.block_until_ready(metrics)  # multi-device CPU collectives must not pile up
+            done = step + 1
+            if done % cfg.run.log_every == 0 or done == end:
+                last = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                last["step"] = done
+                last["seconds"] = time.perf_counter() - t0
+                log.log(last)
+                bar.set_postfix(loss=f"{last['loss']:.4f}", ppl=f"{last['perplexity']:.0f}", dead=int(last["dead_codes_reset"]))
+            if done % cfg.run.checkpoint_every == 0 or done == end:
+                ckpt.save(done, _checkpoint_tree(state, normalizer), iterator.get_state(), config_dict)
+    ckpt.close()
+    return {"workdir": str(workdir), "steps": end, "resumed_from": resumed_from, "last": last, "data": data.report}
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log lines past `step` (written after the checkpoint a run resumes from)."""
+    records = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
+    from bmocap_jax.data import io
+
+    if path.exists():
+        io.write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation
+
+
+def evaluate(
+    tokenizer: Tokenizer,
+    root: str | Path,
+    split: str = "test",
+    batch_size: int = 16,
+    groups: dict[str, str] | None = None,
+    clips: list | None = None,
+) -> dict:
+    """Reconstruct whole clips, decode with the 263-dim codec, report MPJPE (mm) and code use.
+
+    MPJPE is the mean over every valid frame and joint (frames of all clips pooled, as the
+    paper's per-sequence definition extended to a set), positions from the ric slice, no
+    alignment. Clips are cropped to a multiple of 4 frames and evaluated in padded batches with
+    masks (equal to evaluating each clip alone).
+    """
+    from bmocap_jax.evaluation import metrics
+    from bmocap_jax.features import humanml3d as codec
+
+    if clips is None:
+        result = layout.load_split(root, split, min_frames=tokenizer.downsampling)
+        clips = result.clips
+    if not clips:
+        raise DataError(f"{root} [{split}]: no clip to evaluate")
+    groups = layout.read_groups(root) if groups is None else groups
+    feats = [c.features for c in clips]
+    err_sum: dict[str, float] = {}
+    err_count: dict[str, int] = {}
+    all_codes, all_masks = [], []
+    for padded, mask, idx in pipelines.iterate_padded(feats, batch_size, multiple=tokenizer.downsampling):
+        recon, codes = tokenizer.reconstruct(padded, mask)
+        code_mask = mask[:, :: tokenizer.downsampling]
+        pred = codec.decode(recon, mask)
+        true = codec.decode(padded, mask)
+        for b, i in enumerate(idx):
+            if i < 0:
+                continue
+            n = int(mask[b].sum())
+            clip_mpjpe = float(metrics.mpjpe(pred[b], true[b], mask[b]))
+            for key in ("all", groups.get(clips[i].id)):
+                if key is None:
+                    continue
+                err_sum[key] = err_sum.get(key, 0.0) + clip_mpjpe * n
+                err_count[key] = err_count.get(key, 0) + n
+        valid = idx >= 0
+        all_codes.append(codes[valid])
+        all_masks.append(code_mask[valid])
+    codes = np.concatenate([c.reshape(-1) for c in all_codes])
+    cmask = np.concatenate([m.reshape(-1) for m in all_masks])
+    used = codes[cmask]
+    by_group = {g: err_sum[g] / err_count[g] for g in sorted(err_sum) if g != "all"}
+    return {
+        "mpjpe_mm": err_sum["all"] / err_count["all"],
+        "mpjpe_mm_by_group": by_group,
+        "utilization": metrics.codebook_utilization(used, tokenizer.num_codes),
+        "perplexity": metrics.perplexity(used, tokenizer.num_codes),
+        "clips": len(clips),
+        "frames": err_count["all"],
+        "num_codes": tokenizer.num_codes,
+        "split": split,
+    }
+
+
+def tokenize_dataset(tokenizer: Tokenizer, root: str | Path, out: str | Path, split: str = "all",
+                     batch_size: int = 16, progress: bool = True) -> dict:
+    """Write each clip's codes as OUT/ID.npy (int32, (L,)); clips cropped to a multiple of 4."""
+    from tqdm import tqdm
+
+    from bmocap_jax.data import io
+
+    result = layout.load_split(root, split, min_frames=tokenizer.downsampling)
+    clips = result.clips
+    feats = [c.features for c in clips]
+    out = Path(out)
+    written = 0
+    batches = list(pipelines.iterate_padded(feats, batch_size, multiple=tokenizer.downsampling))
+    for padded, mask, idx in tqdm(batches, desc="tokenize", disable=not progress):
+        codes = tokenizer.encode(padded, mask)
+        for b, i in enumerate(idx):
+            if i < 0:
+                continue
+            n = int(mask[b].sum()) // tokenizer.downsampling
+            io.save_npy(out / f"{clips[i].id}.npy", codes[b, :n].astype(np.int32))
+            written += 1
+    io.write_json(out / "tokens.json", {"tokenizer_config": config_base.to_dict(tokenizer.config), "source": str(root),
+                                       "split": split, "clips": written, "problems": [p.id for p in result.problems]})
+    return {"clips": written, "problems": len(result.problems), "out": str(out)}

@@ -1,0 +1,121 @@
+"""Tokenizer training: loss parts, no retracing, bit-identical resume, mixing, init-from."""
+
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bmocap_jax.configs import tokenizer as tc
+from bmocap_jax.data import toy
+from bmocap_jax.tokenizer import losses, steps
+from bmocap_jax.training import tokenizer as driver
+from bmocap_jax.training.logging import read_jsonl
+
+TINY = [
+    "model.width=16", "model.code_dim=8", "model.num_codes=32", "model.depth=1",
+    "data.batch_size=4", "data.window=32", "run.log_every=1", "run.checkpoint_every=3", "optim.warmup_steps=2",
+]
+
+
+@pytest.fixture(scope="module")
+def toy_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("toy")
+    toy.write_toy_dataset(root, clips=14, seed=0, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def synthetic_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("syn")
+    toy.write_toy_dataset(root, clips=14, seed=9, holdout=(), progress=False)
+    return root
+
+
+def test_smooth_l1_and_loss_parts_by_hand():
+    pred = jnp.array([0.0, 0.5, 3.0])
+    np.testing.assert_allclose(losses.smooth_l1(pred, jnp.zeros(3)), [0.0, 0.125, 2.5])
+    recon = jnp.zeros((2, 4, 263))
+    target = jnp.zeros((2, 4, 263)).at[0, :, 4:67].set(0.5).at[1, :, 0].set(2.0)
+    total, parts = losses.vq_loss(recon, target, jnp.array(0.3), alpha=0.5, beta=0.02,
+                                  window_weights=jnp.array([1.0, 3.0]))
+    rec0 = 63 * 0.125 / 263  # window 0: ric half-errors
+    rec1 = 1.5 / 263  # window 1: one dim off by 2 -> 1.5
+    np.testing.assert_allclose(parts["recon_per_window"], [rec0, rec1], rtol=1e-6)
+    np.testing.assert_allclose(parts["recon_loss"], (rec0 + 3 * rec1) / 4, rtol=1e-6)
+    np.testing.assert_allclose(parts["position_loss"], 0.125 / 4, rtol=1e-6)  # only window 0 has ric error
+    np.testing.assert_allclose(total, parts["recon_loss"] + 0.5 * parts["position_loss"] + 0.02 * 0.3, rtol=1e-6)
+
+
+def test_learning_rate_schedule_warmup_and_milestones():
+    sched = steps.learning_rate_schedule(tc.OptimConfig(lr=2e-4, warmup_steps=1000, milestones=(5000,), gamma=0.05))
+    np.testing.assert_allclose(sched(0), 2e-4 / 1000, rtol=1e-6)
+    np.testing.assert_allclose(sched(999), 2e-4, rtol=1e-6)
+    np.testing.assert_allclose(sched(4999), 2e-4, rtol=1e-6)
+    np.testing.assert_allclose(sched(5000), 1e-5, rtol=1e-5)
+
+
+def test_train_step_compiles_once_and_codebook_outside_optimizer():
+    cfg = tc.get_config("cpu_small", TINY)
+    model = steps.build_model(cfg.model, cfg.quantizer)
+    tx = steps.make_optimizer(cfg.optim)
+    state = steps.init_state(model, tx, 0, 32)
+    assert "codebook" not in jax.tree_util.tree_structure(state.params).__repr__()
+
+    @chex.assert_max_traces(n=1)
+    def step(s, b):
+        return steps.train_step(s, b, model=model, tx=tx, loss=cfg.loss, seed=0)
+
+    fn = jax.jit(step)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        batch = {"features": jnp.asarray(rng.normal(size=(4, 32, 263)), jnp.float32), "source": jnp.array([0, 1, 0, 1])}
+        state, metrics = fn(state, batch)
+    assert int(state.step) == 3
+    assert bool(state.collections["codebook"]["quantizer"]["initialized"])
+    assert float(metrics["synthetic_share"]) == 0.5
+    assert np.isfinite(float(metrics["loss"]))
+
+
+def test_resume_is_bit_identical(toy_root, tmp_path):
+    cfg = tc.get_config("cpu_small", TINY + ["run.steps=6", "data.ratio=1:0"])
+    straight = driver.train(cfg, tmp_path / "straight", toy_root, progress=False)
+    driver.train(cfg, tmp_path / "split", toy_root, progress=False, max_steps=3)
+    resumed = driver.train(cfg, tmp_path / "split", toy_root, progress=False)
+    assert resumed["resumed_from"].endswith("step 3")
+    a = driver.load_tokenizer(tmp_path / "straight").variables
+    b = driver.load_tokenizer(tmp_path / "split").variables
+    chex.assert_trees_all_equal(a, b)
+    assert straight["last"]["loss"] == resumed["last"]["loss"]
+    log = read_jsonl(tmp_path / "split" / driver.LOG)
+    assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6]  # no duplicated lines after resuming
+    run = json.loads((tmp_path / "split" / "run.json").read_text())
+    assert run["seed"] == cfg.run.seed and "jax" in run["versions"]
+
+
+def test_mixing_ratio_and_per_source_losses(toy_root, synthetic_root, tmp_path):
+    cfg = tc.get_config("cpu_small", TINY + ["run.steps=3", "data.ratio=1:2", "data.batch_size=6"])
+    out = driver.train(cfg, tmp_path / "mix", toy_root, synthetic_root, progress=False)
+    log = read_jsonl(tmp_path / "mix" / driver.LOG)
+    shares = [r["synthetic_share"] for r in log]
+    assert shares == [pytest.approx(2 / 3)] * 3
+    assert out["last"]["recon_loss_real"] > 0 and out["last"]["recon_loss_synthetic"] > 0
+    with pytest.raises(Exception, match="synthetic"):
+        driver.train(cfg, tmp_path / "nosyn", toy_root, None, progress=False)
+
+
+def test_init_from_keeps_the_codebook(toy_root, tmp_path):
+    cfg = tc.get_config("cpu_small", TINY + ["run.steps=3", "data.ratio=1:0"])
+    driver.train(cfg, tmp_path / "a", toy_root, progress=False)
+    before = driver.load_tokenizer(tmp_path / "a").variables["codebook"]["quantizer"]
+    cfg2 = tc.apply_overrides(cfg, ["run.steps=1", "optim.lr=0.0", "quantizer.mu=1.0"])
+    driver.train(cfg2, tmp_path / "b", toy_root, init_from=tmp_path / "a", progress=False)
+    after = driver.load_tokenizer(tmp_path / "b").variables["codebook"]["quantizer"]
+    # with mu = 1 the EMA statistics cannot move, so any change would be a re-initialisation
+    np.testing.assert_array_equal(after["ema_sum"], before["ema_sum"])
+    np.testing.assert_array_equal(after["codewords"][after["ema_count"] >= 1], before["codewords"][before["ema_count"] >= 1])
+    bad = tc.apply_overrides(cfg, ["model.num_codes=64"])
+    with pytest.raises(Exception, match="num_codes"):
+        driver.train(bad, tmp_path / "c", toy_root, init_from=tmp_path / "a", progress=False)
