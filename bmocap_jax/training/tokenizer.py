@@ -150,7 +150,22 @@ def load_tokenizer(workdir: str | Path, step: int | None = None) -> Tokenizer:
 
 
 def _init_from(path: Path, state: TrainState, cfg: TokenizerConfig) -> tuple[TrainState, Normalizer | None]:
-    """Params and codebook from another workdir (fresh optimiser and step 0)."""
+    """Params and codebook from another workdir, or from T2M-GPT weights (a folder written by
+    `bmocap import-t2mgpt`, or the VQ .pth itself): fresh optimiser and step 0. A T2M-GPT codebook
+    seeds the EMA state (`interop.t2mgpt.seed_codebook`), so it is not re-initialised."""
+    from bmocap_jax.interop import t2mgpt
+
+    if t2mgpt.is_converted_folder(path) or path.is_file():
+        vq = t2mgpt.load_vqvae(path)
+        _check_same_model({"model": dataclasses.asdict(vq.config)}, cfg, str(path))
+        if cfg.data.normalization != "evaluator":
+            import warnings
+
+            warnings.warn(f"{path}: T2M-GPT weights expect T2M-GPT's normalisation (evaluator-scaled std); "
+                          "this run normalises with data.normalization='dataset' (use --set data.normalization=evaluator)",
+                          stacklevel=2)
+        collections = {"codebook": vq.variables["codebook"]}
+        return state.replace(params=vq.variables["params"], collections=collections), vq.normalizer
     other = load_tokenizer(path)
     _check_same_model(config_base.to_dict(other.config), cfg, str(path))
     params = other.variables["params"]
@@ -341,3 +356,46 @@ def tokenize_dataset(tokenizer: Tokenizer, root: str | Path, out: str | Path, sp
     io.write_json(out / "tokens.json", {"tokenizer_config": config_base.to_dict(tokenizer.config), "source": str(root),
                                        "split": split, "clips": written, "problems": [p.id for p in result.problems]})
     return {"clips": written, "problems": len(result.problems), "out": str(out)}
+
+
+def reconstruct_clips(tokenizer: Tokenizer, features: list[np.ndarray], batch_size: int = 16) -> list[np.ndarray]:
+    """Whole-clip reconstructions (unnormalised), each as long as its input: the clip is
+    reconstructed cropped to a multiple of 4 frames and its last 0-3 frames repeat the last
+    reconstructed frame."""
+    out: list[np.ndarray | None] = [None] * len(features)
+    for padded, mask, idx in pipelines.iterate_padded(features, batch_size, multiple=tokenizer.downsampling):
+        recon, _ = tokenizer.reconstruct(padded, mask)
+        for b, i in enumerate(idx):
+            if i < 0:
+                continue
+            n_valid = int(mask[b].sum())
+            rec = recon[b, :n_valid]
+            extra = features[i].shape[0] - n_valid
+            out[i] = np.concatenate([rec, np.repeat(rec[-1:], extra, axis=0)]) if extra else rec
+    return out
+
+
+def reconstruction_fid(tokenizer: Tokenizer, evaluator_path: str | Path, root: str | Path, split: str = "test",
+                       seed: int = 0, repeats: int = 20) -> dict:
+    """Reconstruction FID (and R-precision of the reconstructions) with a text-motion evaluator,
+    through the same protocol as `bmocap eval motions` (20 repeats, 95% intervals)."""
+    from bmocap_jax.data import text_motion as tm
+    from bmocap_jax.evaluation import protocol
+    from bmocap_jax.training.evaluator import load_evaluator
+
+    evaluator = load_evaluator(evaluator_path)
+    loaded = layout.load_split(root, split, captions=True, min_frames=tokenizer.downsampling)
+    items = tm.build_eval_items(loaded.clips)
+    if len(items) < 32:
+        raise DataError(f"{root} [{split}]: {len(items)} captioned clips with 40 <= frames < 200; FID needs at least 32")
+    features = {c.id: c.features for c in loaded.clips}
+    recon = dict(zip(features, reconstruct_clips(tokenizer, list(features.values()))))
+    results = protocol.evaluate(evaluator, items, features, recon, repeats=repeats, seed=seed)
+    pred, gt = results["pred"], results["gt"]
+    return {
+        "fid": pred["fid"]["mean"],
+        "fid_ci95": pred["fid"]["ci95"],
+        "r_precision_top1": pred["r_precision_top1"]["mean"],
+        "r_precision_top1_real": gt["r_precision_top1"]["mean"],
+        "evaluation": results,
+    }

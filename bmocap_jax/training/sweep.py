@@ -1,0 +1,107 @@
+"""Seeded, reproducible tokenizer sweeps: one experiment file, one results table.
+
+An experiment file defines `get_config()` (the base TokenizerConfig) and `sweep()` (a list of
+override dicts, e.g. {"model.num_codes": 4096, "data.ratio": "1:2"}). Each member runs in
+WORKDIR/<name>-<hash of its overrides>, with an explicit seed stored in member.json; running the
+sweep again resumes unfinished members and reproduces finished ones bit for bit (same machine).
+Results (MPJPE per evaluation split, utilisation, perplexity) are gathered in results.md/.csv/.json.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import importlib.util
+import io as _io
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+from bmocap_jax.configs import base as config_base
+from bmocap_jax.configs.tokenizer import TokenizerConfig
+from bmocap_jax.data import io
+from bmocap_jax.errors import ConfigError
+from bmocap_jax.training import tokenizer as driver
+
+
+def load_experiment(path: str | Path):
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"experiment file {path} not found")
+    spec = importlib.util.spec_from_file_location(f"bmocap_experiment_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    for name in ("get_config", "sweep"):
+        if not hasattr(module, name):
+            raise ConfigError(f"{path} must define {name}()")
+    return module
+
+
+def member_name(overrides: dict) -> str:
+    text = json.dumps(overrides, sort_keys=True)
+    short = "-".join(f"{k.split('.')[-1]}{v}".replace(":", "to") for k, v in sorted(overrides.items()))
+    return f"{short}-{hashlib.sha256(text.encode()).hexdigest()[:8]}"
+
+
+def member_config(base: TokenizerConfig, overrides: dict, extra: Sequence[str] = ()) -> TokenizerConfig:
+    items = [f"{k}={json.dumps(v) if isinstance(v, (list, tuple)) else v}" for k, v in overrides.items()]
+    return config_base.apply_overrides(base, [*extra, *items])
+
+
+def run_sweep(
+    experiment: str | Path,
+    workdir: str | Path,
+    real_root: str | Path,
+    synthetic_root: str | Path | None,
+    eval_splits: Sequence[str] = ("test",),
+    extra_overrides: Sequence[str] = (),
+    only: Sequence[int] | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    module = load_experiment(experiment)
+    base = module.get_config()
+    members = list(module.sweep())
+    workdir = Path(workdir)
+    rows = []
+    for index, overrides in enumerate(members):
+        if only is not None and index not in only:
+            continue
+        cfg = member_config(base, overrides, extra_overrides)
+        name = member_name(overrides)
+        mdir = workdir / name
+        mdir.mkdir(parents=True, exist_ok=True)
+        io.write_json(mdir / "member.json", {"index": index, "overrides": overrides, "seed": cfg.run.seed,
+                                            "extra_overrides": list(extra_overrides), "experiment": str(experiment)})
+        if progress:
+            print(f"[{index + 1}/{len(members)}] {name}")
+        uses_synthetic = cfg.data.ratio.split(":")[1].strip() != "0"
+        train = driver.train(cfg, mdir, real_root, synthetic_root if uses_synthetic else None, progress=progress)
+        tokenizer = driver.load_tokenizer(mdir)
+        row = {"member": name, **{k: v for k, v in overrides.items()}, "seed": cfg.run.seed,
+               "steps": train["steps"], "final_loss": train["last"].get("loss")}
+        for split in eval_splits:
+            result = driver.evaluate(tokenizer, real_root, split)
+            io.write_json(mdir / f"eval_{split}.json", result)
+            row[f"mpjpe_mm[{split}]"] = result["mpjpe_mm"]
+            row[f"utilization[{split}]"] = result["utilization"]
+            row[f"perplexity[{split}]"] = result["perplexity"]
+        rows.append(row)
+    write_results(workdir, rows)
+    return rows
+
+
+def write_results(workdir: Path, rows: list[dict]) -> None:
+    if not rows:
+        return
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    for r in rows:
+        cells = [f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys]
+        lines.append("| " + " | ".join(cells) + " |")
+    io.write_text(workdir / "results.md", "\n".join(lines) + "\n")
+    buf = _io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    io.write_text(workdir / "results.csv", buf.getvalue())
+    io.write_json(workdir / "results.json", rows)
