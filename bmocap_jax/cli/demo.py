@@ -30,6 +30,8 @@ class DemoContext:
     seed: int
     data: Path | None = None  # a real HumanML3D folder to use instead of the embedded dataset
     shared: Path | None = None  # the shared real samples, when present
+    evaluator: Path | None = None  # a trained evaluator, once the evaluator stage has run
+    synthetic: Path | None = None  # the synthetic dataset, once synthesis has run
     results: dict = dataclasses.field(default_factory=dict)
 
     def path(self, *parts: str) -> Path:
@@ -68,23 +70,34 @@ def stage_dataset(ctx: DemoContext) -> dict:
             "families": len(summary["families"]), "splits": summary["splits"]}
 
 
+def _pad_to(arr: np.ndarray, n: int) -> np.ndarray:
+    """Repeat the last row up to n rows: one padded shape, one compiled codec for all clips."""
+    return np.concatenate([arr, np.repeat(arr[-1:], n - arr.shape[0], axis=0)])
+
+
 def stage_codec(ctx: DemoContext) -> dict:
     """Round trips of the 263-dim codec on the real samples and the dataset."""
+    n = toy.MAX_FRAMES
     out = {}
     if ctx.shared is not None:
         samples = ctx.shared / "humanml3d_samples"
         loaded = layout.load_clips(samples, ["000000", "012314"], joints=True)
         for clip in loaded.clips:
-            dec = float(np.abs(np.asarray(codec.decode(clip.features)) - clip.joints).max())
-            full = codec.restore_dropped_frame(clip.joints, clip.features)
-            enc = float(np.abs(np.asarray(codec.encode(full)) - clip.features).max())
-            out[f"real_{clip.id}"] = {"decode_error_m": dec, "reencode_error": enc}
-    # corrected vs reference mode on the dataset: both decode back to the same canonical motion
+            t = clip.num_frames
+            decoded = np.asarray(codec.decode(_pad_to(clip.features, n)))[:t]
+            full = np.asarray(codec.restore_dropped_frame(clip.joints, clip.features))
+            feats = np.asarray(codec.encode(_pad_to(full, n), length=t + 1))[:t]
+            out[f"real_{clip.id}"] = {"decode_error_m": float(np.abs(decoded - clip.joints).max()),
+                                      "reencode_error": float(np.abs(feats - clip.features).max())}
+    # corrected mode on the dataset: FK of the rot6d slice agrees with the ric slice
     result = layout.load_split(ctx.data, "test", joints=True)
     errs = []
     for clip in result.clips[:4]:
-        feats = np.asarray(codec.encode(clip.joints, mode="corrected"))
-        errs.append(float(np.abs(np.asarray(codec.decode_rotations(feats, mode="corrected")) - np.asarray(codec.decode(feats))).max()))
+        t = clip.num_frames
+        feats = codec.encode(_pad_to(clip.joints, n), mode="corrected", length=t)
+        fk = np.asarray(codec.decode_rotations(feats, mode="corrected"))[: t - 1]
+        ric = np.asarray(codec.decode(feats))[: t - 1]
+        errs.append(float(np.abs(fk - ric).max()))
     out["corrected_mode_fk_vs_ric_m"] = max(errs) if errs else None
     return out
 
@@ -130,10 +143,84 @@ def stage_figures(ctx: DemoContext) -> dict:
     return {"families_png": str(path)}
 
 
+def stage_render(ctx: DemoContext) -> dict:
+    """A GIF of one embedded clip next to a real one (when the shared samples are present)."""
+    from bmocap_jax.viz.render import render_motions
+
+    result = layout.load_split(ctx.data, "test", joints=True, captions=True)
+    clip = result.clips[0]
+    motions, titles = [clip.joints], [f"{clip.id} ({layout.read_groups(ctx.data).get(clip.id, 'clip')})"]
+    if ctx.shared is not None:
+        real = layout.load_clips(ctx.shared / "humanml3d_samples", ["012314"], joints=True).clips
+        if real:
+            motions.append(real[0].joints)
+            titles.append("HumanML3D 012314 (real)")
+    path = ctx.path("figures", "clips.gif")
+    render_motions(motions, path, titles=titles, caption=clip.captions[0].text if clip.captions else None,
+                   stride=2 if ctx.quick else 1, dpi=60)
+    return {"gif": str(path), "panels": len(motions)}
+
+
+def _sizes(ctx: DemoContext) -> dict:
+    if ctx.quick:
+        return {"tokenizer_steps": 60, "evaluator": None}
+    return {"tokenizer_steps": 800, "evaluator": ("200", "600")}
+
+
+def stage_evaluator(ctx: DemoContext) -> dict:
+    """A small text-motion evaluator trained on the dataset (for FID and R-precision)."""
+    sizes = _sizes(ctx)["evaluator"]
+    if sizes is None:
+        return {"skipped": "quick mode"}
+    from bmocap_jax.configs import evaluator as evaluator_config
+    from bmocap_jax.training.evaluator import train_evaluator
+
+    movement, contrastive = sizes
+    cfg = evaluator_config.apply_overrides(
+        evaluator_config.get_config("cpu_small"), [f"movement_steps={movement}", f"steps={contrastive}"]
+    )
+    workdir = ctx.out / "evaluator"
+    train_evaluator(ctx.data, workdir, cfg, seed=ctx.seed, progress=True)
+    ctx.evaluator = workdir
+    return {"workdir": str(workdir), "movement_steps": int(movement), "contrastive_steps": int(contrastive)}
+
+
+def _train_tokenizer(ctx: DemoContext, name: str, synthetic: Path | None, ratio: str) -> dict:
+    from bmocap_jax.configs import tokenizer as tokenizer_config
+    from bmocap_jax.training import tokenizer as driver
+
+    steps = _sizes(ctx)["tokenizer_steps"]
+    cfg = tokenizer_config.get_config("cpu_small", [f"run.steps={steps}", f"data.ratio={ratio}", f"run.seed={ctx.seed}",
+                                                    f"run.checkpoint_every={steps}", "run.log_every=20",
+                                                    f"optim.milestones=[{int(steps * 0.8)}]"])
+    workdir = ctx.out / "tokenizers" / name
+    driver.train(cfg, workdir, ctx.data, synthetic, progress=True)
+    tokenizer = driver.load_tokenizer(workdir)
+    out = {"workdir": str(workdir), "steps": steps, "ratio": ratio}
+    for split in ("test", "ood"):
+        result = driver.evaluate(tokenizer, ctx.data, split)
+        out[split] = {k: result[k] for k in ("mpjpe_mm", "utilization", "perplexity", "clips")}
+    evaluator = getattr(ctx, "evaluator", None)
+    if evaluator is not None:
+        fid = driver.reconstruction_fid(tokenizer, evaluator, ctx.data, "test", seed=ctx.seed, repeats=5)
+        out["test"]["fid"] = fid["fid"]
+        out["test"]["r_precision_top1"] = fid["r_precision_top1"]
+        out["test"]["r_precision_top1_real"] = fid["r_precision_top1_real"]
+    return out
+
+
+def stage_tokenizer_real(ctx: DemoContext) -> dict:
+    """A tokenizer trained on real (embedded) data only: MPJPE in and out of distribution."""
+    return _train_tokenizer(ctx, "real_only", None, "1:0")
+
+
 STAGES: list[tuple[str, Callable[[DemoContext], dict]]] = [
     ("dataset", stage_dataset),
     ("codec", stage_codec),
     ("figures", stage_figures),
+    ("render", stage_render),
+    ("evaluator", stage_evaluator),
+    ("tokenizer_real_only", stage_tokenizer_real),
 ]
 
 

@@ -24,13 +24,12 @@ around does not flip. Re-importing gives the input joints back to well under 1 m
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import itertools
 import json
 import math
 import re
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from functools import partial
 from pathlib import Path
 
@@ -60,13 +59,6 @@ TYPICAL_LEG_M = 0.85  # thigh + shin of an adult, used to guess the unit
 _AXIS_LETTERS = ("x", "y", "z")
 
 
-@contextlib.contextmanager
-def _jnp_broadcasting() -> Iterator[None]:
-    """Allow jnp rank promotion inside library calls (some shared helpers rely on it)."""
-    with jax.numpy_rank_promotion("allow"):
-        yield
-
-
 def _bucket(n: int, minimum: int = 1024) -> int:
     """Next power of two >= n (at least `minimum`): padded sizes keep jit compilations few."""
     return max(minimum, 1 << max(0, int(n - 1).bit_length()))
@@ -77,8 +69,7 @@ def _padded_call(fn, x: np.ndarray, fill: np.ndarray) -> np.ndarray:
     n = x.shape[0]
     padded = np.broadcast_to(fill, (_bucket(n),) + x.shape[1:]).copy()
     padded[:n] = x
-    with _jnp_broadcasting():
-        out = fn(jnp.asarray(padded, jnp.float32))
+    out = fn(jnp.asarray(padded, jnp.float32))
     return np.asarray(out, np.float64)[:n]
 
 
@@ -1205,9 +1196,8 @@ def humanml3d_features(
         raise DataError(f"a clip needs at least 2 frames at {TARGET_FPS:g} fps, got {n}")
     pad = _bucket_frames(n)
     padded = np.concatenate([joints, np.repeat(joints[-1:], pad - n, axis=0)]).astype(np.float32)
-    with _jnp_broadcasting():
-        feats = codec.encode(jnp.asarray(padded), mode=mode, length=n)
-        new_joints = codec.decode(feats)
+    feats = codec.encode(jnp.asarray(padded), mode=mode, length=n)
+    new_joints = codec.decode(feats)
     return np.asarray(feats)[: n - 1], np.asarray(new_joints)[: n - 1]
 
 
@@ -1370,48 +1360,6 @@ def _root_frame(joints: jax.Array) -> jax.Array:
     return rot.qfix(rot.matrix_to_quat(jnp.stack([x, y, z], axis=-1)), axis=0)
 
 
-def _depth_levels() -> list[np.ndarray]:
-    """Joints 1..21 grouped by depth in the tree (parents always in an earlier group)."""
-    depth = [0] * topo.NUM_JOINTS
-    for k in range(1, topo.NUM_JOINTS):
-        depth[k] = depth[topo.PARENTS[k]] + 1
-    return [
-        np.array([k for k in range(1, topo.NUM_JOINTS) if depth[k] == d])
-        for d in range(1, max(depth) + 1)
-    ]
-
-
-def swing_ik(joints: jax.Array, root_rotation: jax.Array) -> jax.Array:
-    """Hierarchical swing-only IK: (T, 22, 3), (T, 4) -> local rotations (T, 22, 4).
-
-    Bone k's local rotation is the minimal arc from its rest direction RAW_OFFSETS[k] to its
-    direction seen in its parent bone's frame, so rotations follow the body: a body that
-    turns around keeps small, continuous local rotations. `kinematics.forward_kinematics` with
-    frame_parents = PARENTS and offsets = lengths * RAW_OFFSETS rebuilds the joints exactly.
-    Bones of equal depth are solved together (7 steps instead of 21).
-    """
-    parents = np.array([max(p, 0) for p in topo.PARENTS])
-    raw = jnp.asarray(topo.RAW_OFFSETS, joints.dtype)
-    acc = jnp.broadcast_to(root_rotation[:, None], joints.shape[:-1] + (4,))
-    local = acc
-    for ks in _depth_levels():
-        ps = parents[ks]
-        seen = rot.qrot(rot.qinv(acc[:, ps]), joints[:, ks] - joints[:, ps])
-        q = rot.qbetween(jnp.broadcast_to(raw[ks], seen.shape), rot.normalize(seen))
-        local = local.at[:, ks].set(q)
-        acc = acc.at[:, ks].set(rot.qmul(acc[:, ps], q))
-    return local
-
-
-def _global_bone_rotations(local: jax.Array) -> jax.Array:
-    """Accumulate local rotations (T, 22, 4) down the true hierarchy (entry 0: the root)."""
-    parents = np.array([max(p, 0) for p in topo.PARENTS])
-    acc = jnp.broadcast_to(local[:, :1], local.shape)
-    for ks in _depth_levels():
-        acc = acc.at[:, ks].set(rot.qmul(acc[:, parents[ks]], local[:, ks]))
-    return acc
-
-
 def continuous_euler(angles: np.ndarray) -> np.ndarray:
     """Make Tait-Bryan angles (T, ..., 3) radians continuous over time.
 
@@ -1444,8 +1392,7 @@ def _as_joints(motion: np.ndarray, where: str) -> np.ndarray:
     if motion.ndim == 2 and motion.shape[1] == codec.FEATURE_DIM:
         if not np.isfinite(motion).all():
             raise DataError(f"{where}: non-finite feature values")
-        with _jnp_broadcasting():
-            return np.asarray(codec.decode(jnp.asarray(motion, jnp.float32)), np.float64)
+        return np.asarray(codec.decode(jnp.asarray(motion, jnp.float32)), np.float64)
     if motion.ndim == 3 and motion.shape[1:] == (topo.NUM_JOINTS, 3):
         if not np.isfinite(motion).all():
             raise DataError(f"{where}: non-finite joint positions")
@@ -1459,7 +1406,7 @@ def _as_joints(motion: np.ndarray, where: str) -> np.ndarray:
 def _export_angles(joints: jax.Array, order: str, root_order: str) -> tuple[jax.Array, jax.Array]:
     """Joints (T, 22, 3) -> (joints on the target skeleton, Euler angles (T, nodes, 3) radians)."""
     j = kin.set_bone_lengths(joints, jnp.asarray(topo.TARGET_BONE_LENGTHS))
-    acc = _global_bone_rotations(swing_ik(j, _root_frame(j)))
+    acc = kin.accumulate_rotations(kin.swing_inverse_kinematics(j, _root_frame(j)))
     nodes = _export_nodes()
     glob = acc[:, np.array([max(bone, 0) for _, _, _, bone in nodes])]  # root: bone -1 -> acc[:, 0]
     parent_glob = glob[:, np.array([max(parent, 0) for _, parent, _, _ in nodes])]
@@ -1487,7 +1434,7 @@ def export_bvh(
     """Joints (T, 22, 3) metres or features (T, 263) -> BVH text on the HumanML3D target skeleton.
 
     Bone directions are kept and lengths set to the target's (kinematics.set_bone_lengths);
-    rotations come from `swing_ik` (sign-continuous through rotations.qfix) and are written as
+    rotations come from `kinematics.swing_inverse_kinematics` (sign-continuous through rotations.qfix) and are written as
     Euler angles made continuous by `continuous_euler`; `order`/`root_order` are the channel
     orders (the root's yaw comes first by default, so turning never nears gimbal lock).
     """
@@ -1500,8 +1447,7 @@ def export_bvh(
     n = joints.shape[0]
     pad = _bucket_frames(n)
     padded = np.concatenate([joints, np.repeat(joints[-1:], pad - n, axis=0)]).astype(np.float32)
-    with _jnp_broadcasting():
-        j, angles = _export_angles(jnp.asarray(padded), order.upper(), root_order.upper())
+    j, angles = _export_angles(jnp.asarray(padded), order.upper(), root_order.upper())
     angles = np.rad2deg(continuous_euler(np.asarray(angles, np.float64)[:n]))
     per_metre = 1.0 / UNITS[units]
     root_pos = np.asarray(j, np.float64)[:n, 0] * per_metre

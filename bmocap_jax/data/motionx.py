@@ -178,8 +178,7 @@ def decode_features(features: np.ndarray) -> np.ndarray:
     n = features.shape[0]
     padded = np.zeros((_bucket_frames(n), features.shape[1]), np.float32)
     padded[:n] = features  # decoding is causal: the padding never changes earlier frames
-    with jax.numpy_rank_promotion("allow"):
-        return np.asarray(codec.decode(jnp.asarray(padded)))[:n]
+    return np.asarray(codec.decode(jnp.asarray(padded)))[:n]
 
 
 def _transform(clip: Clip, fps: float | None, source_fps: float, undo: bool, mode: str) -> None:
@@ -257,12 +256,11 @@ def _great_circle_rows(d0: np.ndarray, d1: np.ndarray, t: np.ndarray) -> np.ndar
     n = d0.shape[0]
     size = max(1024, 1 << max(0, int(n - 1).bit_length()))  # few distinct shapes to compile
     pad = lambda a, fill: np.concatenate([a, np.broadcast_to(fill, (size - n,) + a.shape[1:])])  # noqa: E731
-    with jax.numpy_rank_promotion("allow"):
-        out = _great_circle(
-            jnp.asarray(pad(d0, (0.0, 1.0, 0.0)), jnp.float32),
-            jnp.asarray(pad(d1, (0.0, 1.0, 0.0)), jnp.float32),
-            jnp.asarray(pad(t, 0.0), jnp.float32),
-        )
+    out = _great_circle(
+        jnp.asarray(pad(d0, (0.0, 1.0, 0.0)), jnp.float32),
+        jnp.asarray(pad(d1, (0.0, 1.0, 0.0)), jnp.float32),
+        jnp.asarray(pad(t, 0.0), jnp.float32),
+    )
     return np.asarray(out, np.float64)[:n]
 
 

@@ -172,3 +172,43 @@ def uniform_skeleton(joints: Array, target_lengths: Array = topo.TARGET_BONE_LEN
     src = bone_lengths(joints[0])
     scale = leg_length(jnp.asarray(target_lengths, joints.dtype)) / leg_length(src)
     return set_bone_lengths(joints, target_lengths, root_position=joints[:, 0] * scale)
+
+
+def depth_levels(parents: Sequence[int] = topo.PARENTS) -> list[np.ndarray]:
+    """Joints 1..J-1 grouped by depth in the tree (parents always in an earlier group)."""
+    depth = [0] * len(parents)
+    for k in range(1, len(parents)):
+        depth[k] = depth[parents[k]] + 1
+    return [np.array([k for k in range(1, len(parents)) if depth[k] == d]) for d in range(1, max(depth) + 1)]
+
+
+def accumulate_rotations(local: Array, parents: Sequence[int] = topo.PARENTS) -> Array:
+    """Local rotations (..., J, 4) -> rotations accumulated down the true hierarchy (entry 0: root)."""
+    parent_idx = np.array([max(p, 0) for p in parents])
+    acc = jnp.broadcast_to(local[..., :1, :], local.shape)
+    for ks in depth_levels(parents):
+        acc = acc.at[..., ks, :].set(rot.qmul(acc[..., parent_idx[ks], :], local[..., ks, :]))
+    return acc
+
+
+def swing_inverse_kinematics(joints: Array, root_rotation: Array) -> Array:
+    """Hierarchical swing-only IK: joints (..., J, 3), root rotations (..., 4) -> local (..., J, 4).
+
+    Unlike `inverse_kinematics` (the reference's minimal arcs in world space, whose twist about
+    each bone jumps when the body turns around), bone k's local rotation here is the minimal arc
+    from its rest direction to its direction *seen in its parent bone's frame*, so rotations
+    follow the body and stay small and continuous (what BVH export needs).
+    `forward_kinematics(local, root, lengths * RAW_OFFSETS, frame_parents=PARENTS)` rebuilds the
+    joints. Bones of equal depth are solved together (7 steps instead of 21).
+    """
+    parent_idx = np.array([max(p, 0) for p in topo.PARENTS])
+    raw = jnp.asarray(topo.RAW_OFFSETS, joints.dtype)
+    acc = jnp.broadcast_to(root_rotation[..., None, :], joints.shape[:-1] + (4,))
+    local = acc
+    for ks in depth_levels():
+        ps = parent_idx[ks]
+        seen = rot.qrot(rot.qinv(acc[..., ps, :]), joints[..., ks, :] - joints[..., ps, :])
+        q = rot.qbetween(jnp.broadcast_to(raw[ks], seen.shape), rot.normalize(seen))
+        local = local.at[..., ks, :].set(q)
+        acc = acc.at[..., ks, :].set(rot.qmul(acc[..., ps, :], q))
+    return local

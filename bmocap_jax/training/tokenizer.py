@@ -158,12 +158,12 @@ def _init_from(path: Path, state: TrainState, cfg: TokenizerConfig) -> tuple[Tra
     if t2mgpt.is_converted_folder(path) or path.is_file():
         vq = t2mgpt.load_vqvae(path)
         _check_same_model({"model": dataclasses.asdict(vq.config)}, cfg, str(path))
-        if cfg.data.normalization != "evaluator":
+        if vq.normalizer is None and cfg.data.normalization != "evaluator":
             import warnings
 
-            warnings.warn(f"{path}: T2M-GPT weights expect T2M-GPT's normalisation (evaluator-scaled std); "
-                          "this run normalises with data.normalization='dataset' (use --set data.normalization=evaluator)",
-                          stacklevel=2)
+            warnings.warn(f"{path}: no normalisation statistics stored with these T2M-GPT weights (import them with "
+                          "--meta); they expect T2M-GPT's evaluator-scaled std, and this run normalises with the "
+                          "dataset's Mean/Std (use --set data.normalization=evaluator)", stacklevel=2)
         collections = {"codebook": vq.variables["codebook"]}
         return state.replace(params=vq.variables["params"], collections=collections), vq.normalizer
     other = load_tokenizer(path)
@@ -202,26 +202,29 @@ def train(
     repl, batch_sh = sharding.replicated(mesh), sharding.batch_sharded(mesh)
 
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
-    iterator = _batch_iterator(data, cfg)
     start = ckpt.latest_step()
+    data_state = None
     if start is not None:
         saved = ckpt.read_config(start)
         _check_same_model(saved, cfg, str(workdir))
         tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)
-        state, normalizer = tree["train_state"], tree["normalizer"]
-        iterator.set_state(data_state)
+        state, normalizer = tree["train_state"], tree["normalizer"]  # the run's own statistics
         resumed_from = f"{workdir} step {start}"
     else:
         state = steps.init_state(model, tx, cfg.run.seed, cfg.data.window)
         normalizer = data.normalizer
         resumed_from = None
         if init_from is not None:
-            state, other_norm = _init_from(Path(init_from), state, cfg)
+            # a pretrained tokenizer keeps the statistics its weights were trained with
+            state, pretrained_norm = _init_from(Path(init_from), state, cfg)
+            if pretrained_norm is not None:
+                normalizer = pretrained_norm
             resumed_from = f"init from {init_from}"
         start = 0
-    data_norm = data.normalizer
-    if not np.allclose(np.asarray(normalizer.mean), np.asarray(data_norm.mean)) and start > 0:
-        raise ConfigError(f"{workdir}: the dataset's Mean/Std differ from those the run started with")
+    data.normalizer = normalizer
+    iterator = _batch_iterator(data, cfg)
+    if data_state is not None:
+        iterator.set_state(data_state)
     state = jax.device_put(state, repl)
     write_run_metadata(workdir, {"tokenizer": config_base.to_dict(cfg), "real": str(real_root),
                                  "synthetic": None if synthetic_root is None else str(synthetic_root),

@@ -510,9 +510,8 @@ def test_real_walks_import_plausibly(imported, name):
 @pytest.mark.parametrize("name", WALKS)
 def test_real_walks_round_trip_through_the_codec(imported, name):
     r = imported[name]
-    with jax.numpy_rank_promotion("allow"):
-        np.testing.assert_array_equal(np.asarray(codec.decode(r.features)), r.new_joints)
-        restored = np.asarray(codec.restore_dropped_frame(r.new_joints, r.features))
+    np.testing.assert_array_equal(np.asarray(codec.decode(r.features)), r.new_joints)
+    restored = np.asarray(codec.restore_dropped_frame(r.new_joints, r.features))
     again, again_joints = B.humanml3d_features(restored)  # the padded codec call: no new compile
     np.testing.assert_allclose(again, r.features, atol=2e-5)
     np.testing.assert_allclose(again_joints, r.new_joints, atol=2e-5)
@@ -556,13 +555,12 @@ def test_swing_ik_rebuilds_joints_with_library_fk(humanml3d_samples):
 
     @jax.jit
     def ik_fk(joints):
-        local = rot.quat_to_matrix(B.swing_ik(joints, B._root_frame(joints)))
+        local = rot.quat_to_matrix(kin.swing_inverse_kinematics(joints, B._root_frame(joints)))
         return kin.forward_kinematics_matrices(
             local, joints[:, 0], topo.TARGET_OFFSETS, topo.PARENTS, topo.PARENTS
         )
 
-    with jax.numpy_rank_promotion("allow"):
-        fk = ik_fk(jax.numpy.asarray(j))
+    fk = ik_fk(jax.numpy.asarray(j))
     np.testing.assert_allclose(np.asarray(fk), j, atol=1e-5)
 
 
@@ -593,8 +591,7 @@ def test_export_static_pose_turning_twice(humanml3d_samples):
 
 def test_export_from_features_and_bad_shapes(humanml3d_samples):
     feats = layout.load_features(humanml3d_samples, "012314")
-    with jax.numpy_rank_promotion("allow"):
-        joints = np.asarray(codec.decode(feats))
+    joints = np.asarray(codec.decode(feats))
     assert np.abs(reimport(B.export_bvh(feats)) - joints).max() < 1e-3
     for bad in (
         np.zeros((5, 21, 3)),
@@ -610,9 +607,8 @@ def test_continuous_euler_removes_branch_and_wrap_jumps():
     true = np.stack(
         [np.linspace(0, 400, 60), np.linspace(-80, 120, 60), np.linspace(10, -300, 60)], 1
     )
-    with jax.numpy_rank_promotion("allow"):
-        q = rot.euler_to_quat(jax.numpy.asarray(np.deg2rad(true), jax.numpy.float32), "zxy")
-        raw = np.asarray(rot.quat_to_euler(q, "zxy"), np.float64)
+    q = rot.euler_to_quat(jax.numpy.asarray(np.deg2rad(true), jax.numpy.float32), "zxy")
+    raw = np.asarray(rot.quat_to_euler(q, "zxy"), np.float64)
     fixed = np.rad2deg(B.continuous_euler(raw))
     assert np.abs(np.diff(np.rad2deg(raw), axis=0)).max() > 90  # the raw angles do jump
     assert np.abs(np.diff(fixed, axis=0)).max() < 12

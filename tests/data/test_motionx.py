@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import pytest
 
@@ -129,8 +128,7 @@ def test_resample_joints_keeps_bones_and_follows_great_circles():
     tt = np.arange(21) * 1.5
     want = np.stack([0 * tt, -np.cos(rate * tt), np.sin(rate * tt)], 1) * length
     np.testing.assert_allclose(out[:, w] - out[:, e], want, atol=1e-5)  # halfway frames on the arc
-    with jax.numpy_rank_promotion("allow"):
-        lengths = np.asarray(kin.bone_lengths(out))
+    lengths = np.asarray(kin.bone_lengths(out))
     np.testing.assert_allclose(
         lengths[:, 1:], np.broadcast_to(topo.TARGET_BONE_LENGTHS[1:], (21, 21)), atol=1e-5
     )
@@ -154,8 +152,7 @@ def test_resampled_load_reencodes(tmp_path, sample):
     # idea400/a has 40 joint frames at 30 fps -> 27 at 20 fps -> 26 feature rows.
     a = by_id["idea400/a"]
     assert a.features.shape == (26, codec.FEATURE_DIM) and a.joints.shape == (26, 22, 3)
-    with jax.numpy_rank_promotion("allow"):
-        np.testing.assert_allclose(np.asarray(codec.decode(a.features)), a.joints, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(codec.decode(a.features)), a.joints, atol=1e-6)
     assert by_id["kungfu/k1"].features.shape[0] == 26  # from features only: decoded first
     fixed = mx.load_motionx(tmp_path, subsets=["idea400"], undo_double_translation=True)
     raw = mx.load_motionx(tmp_path, subsets=["idea400"])

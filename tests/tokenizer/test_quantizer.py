@@ -66,7 +66,7 @@ def test_small_batch_initialisation_tiles_with_noise():
 def test_restored_codebook_is_never_reinitialised():
     q = EMAQuantizer(num_codes=4, code_dim=2, mu=0.5)
     z = jnp.ones((1, 8, 2))
-    variables = q.init({"params": jax.random.key(0)}, z)
+    q.init({"params": jax.random.key(0)}, z)
     preset = {
         "codewords": jnp.array([[1.0, 1.0], [5.0, 5.0], [-5.0, 0.0], [0.0, -5.0]]),
         "ema_sum": jnp.array([[2.0, 2.0], [5.0, 5.0], [-5.0, 0.0], [0.0, -5.0]]),

@@ -1,0 +1,120 @@
+"""Tokenizer speed and memory: the JAX VQ-VAE train step vs the PyTorch version of the same model.
+
+    python benchmarks/bench_tokenizer.py [--iters 7] [--batch 32] [--window 64] [--codes 2048]
+
+The `paper` widths (width = code dim = 512, depth 3, K = 2048, 19.4 M parameters); a train step
+is forward + smooth-L1 reconstruction + 0.5 x ric term + 0.02 x commitment, backward and AdamW
+(2e-4, betas 0.9/0.99), on one batch of 32 windows of 64 frames. The PyTorch side is the torch
+module written for the parity tests (tests/torch_reference/t2mgpt.py), run with 2 intra-op
+threads (T2M-GPT's own code measured 0.70 s per step on this kind of machine). Each framework
+runs in its own process so peak memory (max RSS) is its own. Prints one Markdown table.
+Runtime: about 2 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+FLOPS_PER_STEP = 107e9  # measured for this configuration (reference/t2mgpt.md section h)
+
+
+def _median_time(fn, iters: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def worker_jax(args) -> dict:
+    from functools import partial
+
+    import jax
+    import jax.numpy as jnp
+
+    from bmocap_jax.configs import tokenizer as tc
+    from bmocap_jax.tokenizer import steps
+
+    cfg = tc.apply_overrides(tc.PAPER, [f"model.num_codes={args.codes}"])
+    model = steps.build_model(cfg.model, cfg.quantizer)
+    tx = steps.make_optimizer(cfg.optim)
+    state = steps.init_state(model, tx, 0, args.window)
+    step = jax.jit(partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=0), donate_argnums=0)
+    batch = {"features": jax.random.normal(jax.random.key(1), (args.batch, args.window, 263)),
+             "source": jnp.zeros((args.batch,), jnp.int32)}
+    holder = {"state": state}
+
+    def run_step():
+        holder["state"], metrics = step(holder["state"], batch)
+        jax.block_until_ready(metrics["loss"])
+
+    t_step = _median_time(run_step, args.iters)
+    variables = holder["state"].variables()
+    x = jax.random.normal(jax.random.key(2), (32, 196, 263))
+    t_enc = _median_time(lambda: jax.block_until_ready(steps.encode(variables, x, None, model)), args.iters)
+    return {"step_s": t_step, "encode_frames_s": 32 * 196 / t_enc, "devices": str(jax.devices()[0]),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def worker_torch(args) -> dict:
+    import torch
+
+    sys.path.insert(0, str(REPO))
+    from tests.torch_reference import t2mgpt as ref
+
+    torch.set_num_threads(2)
+    torch.manual_seed(0)
+    model = ref.HumanVQVAE(num_codes=args.codes, width=512, code_dim=512)
+    step = ref.make_vq_train_step(model)
+    x = torch.randn(args.batch, args.window, 263)
+    t_step = _median_time(lambda: step(x), args.iters)
+    model.eval()
+    xe = torch.randn(32, 196, 263)
+    with torch.no_grad():
+        t_enc = _median_time(lambda: model.encode(xe), args.iters)
+    return {"step_s": t_step, "encode_frames_s": 32 * 196 / t_enc, "threads": torch.get_num_threads(),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--iters", type=int, default=7)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--window", type=int, default=64)
+    parser.add_argument("--codes", type=int, default=2048)
+    parser.add_argument("--worker", choices=("jax", "torch"), default=None)
+    args = parser.parse_args()
+    if args.worker is not None:
+        print(json.dumps(worker_jax(args) if args.worker == "jax" else worker_torch(args)))
+        return
+    results = {}
+    for name in ("jax", "torch"):
+        cmd = [sys.executable, __file__, "--worker", name, "--iters", str(args.iters), "--batch", str(args.batch),
+               "--window", str(args.window), "--codes", str(args.codes)]
+        out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=True)
+        results[name] = json.loads(out.stdout.strip().splitlines()[-1])
+    j, t = results["jax"], results["torch"]
+    print(f"batch {args.batch} x {args.window} frames, K = {args.codes}, width 512; torch threads {t['threads']}")
+    print("| figure | JAX (bmocap_jax) | PyTorch (same model) | ratio |")
+    print("|---|---:|---:|---:|")
+    print(f"| train step, median (s) | {j['step_s']:.3f} | {t['step_s']:.3f} | {t['step_s'] / j['step_s']:.2f}x faster |")
+    flops = FLOPS_PER_STEP * (args.batch / 32) * (args.window / 64)
+    print(f"| achieved GFLOP/s | {flops / j['step_s'] / 1e9:.0f} | {flops / t['step_s'] / 1e9:.0f} | |")
+    print(f"| tokenization (frames/s, 32 x 196) | {j['encode_frames_s']:,.0f} | {t['encode_frames_s']:,.0f} | "
+          f"{j['encode_frames_s'] / t['encode_frames_s']:.2f}x |")
+    print(f"| peak memory (max RSS, MB) | {j['peak_rss_mb']:,.0f} | {t['peak_rss_mb']:,.0f} | |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,291 @@
+"""T2M-GPT's text-to-motion transformer (`Text2Motion_Transformer`) in Flax linen.
+
+The published architecture, exactly:
+
+- position 0 is the text slot: `cond_emb` Linear(clip_dim -> E) of the (B, clip_dim) CLIP feature;
+  positions 1..L are `tok_emb` Embedding(K + 2, E) of the codes (END = K, PAD = K + 1);
+- the fixed interleaved sinusoid (block_size, E) is added (even channels sin(p w_i), odd
+  channels cos(p w_i), w_i = exp(-2i ln(10000) / E)). It is a constant here, not a parameter;
+  T2M-GPT's learned `pos_embedding` table is never used by its forward and is dropped (the
+  converter accepts it and records that it was dropped);
+- `num_layers` pre-LN blocks in `trans_base`, then `num_layers` more in `trans_head` (2 x
+  num_layers in all); each block is x + Attn(LN1 x), then x + MLP(LN2 x), LayerNorm eps 1e-5;
+- attention: separate `key`, `query`, `value` and `proj` Linear(E, E) with bias, n_head heads,
+  scores / sqrt(head_dim), a full causal mask (the text slot attends only to itself);
+- MLP: Linear(E, fc_rate E) -> exact (erf) GELU -> Linear(fc_rate E, E) -> dropout;
+- dropout (attention, residual, MLP) with rate `dropout`, inactive when `deterministic`;
+- `ln_f`, then the bias-free `head` Linear(E -> K + 1): logits (B, L + 1, K + 1), no PAD logit.
+
+Parameter names mirror the torch state dict, so the map is one to one: `trans_base.tok_emb.weight`
+-> trans_base/tok_emb/embedding, `trans_base.blocks.0.attn.key.weight` ->
+trans_base/blocks_0/attn/key/kernel (transposed), `trans_base.blocks.0.mlp.2.bias` ->
+trans_base/blocks_0/mlp_2/bias, `trans_head.ln_f.weight` -> trans_head/ln_f/scale,
+`trans_head.head.weight` -> trans_head/head/kernel (transposed). Initialisation is T2M-GPT's:
+N(0, 0.02) for Linear and Embedding weights, zero biases, LayerNorm scale 1 / bias 0.
+
+Incremental decoding (`step`) carries an explicit key/value cache (a pytree, no mutable Flax
+collection); its logits equal the full forward's at the same position.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+LN_EPS = 1e-5  # torch.nn.LayerNorm default (Flax's default is 1e-6)
+_init = nn.initializers.normal(stddev=0.02)
+
+
+@dataclasses.dataclass(frozen=True)
+class GPTConfig:
+    """Sizes of the transformer. `num_layers` is per half: the model has 2 x num_layers blocks."""
+
+    num_codes: int = 512  # K: the VQ codebook size
+    embed_dim: int = 1024  # E
+    clip_dim: int = 512
+    block_size: int = 51  # positions: the text slot + at most block_size - 1 tokens
+    num_layers: int = 9
+    n_head: int = 16
+    fc_rate: int = 4
+    dropout: float = 0.1
+
+    @property
+    def end_token(self) -> int:
+        return self.num_codes
+
+    @property
+    def pad_token(self) -> int:
+        return self.num_codes + 1
+
+    @property
+    def max_tokens(self) -> int:
+        """Most tokens a sample can hold (50 for block 51, i.e. 200 frames)."""
+        return self.block_size - 1
+
+    def validate(self) -> GPTConfig:
+        if self.embed_dim % self.n_head:
+            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by n_head {self.n_head}")
+        if self.block_size < 2:
+            raise ValueError(f"block_size must be at least 2, got {self.block_size}")
+        return self
+
+
+# T2M-GPT's README command for HumanML3D (228,415,488 torch parameters, 314 state-dict entries).
+T2MGPT_README = GPTConfig()
+# The Text2Motion_Transformer constructor defaults (for reference; not the released model).
+T2MGPT_CTOR_DEFAULTS = GPTConfig(num_codes=1024, embed_dim=512, block_size=16, num_layers=2, n_head=8)
+# A tiny configuration for tests.
+TINY = GPTConfig(num_codes=32, embed_dim=32, clip_dim=16, block_size=11, num_layers=1, n_head=4, fc_rate=2)
+
+
+def sinusoid_table(block_size: int, embed_dim: int) -> np.ndarray:
+    """(block_size, E) float32: channel 2i = sin(p w_i), channel 2i + 1 = cos(p w_i)."""
+    pos = np.arange(block_size, dtype=np.float64)[:, None]
+    omega = np.exp(-np.arange(0, embed_dim, 2, dtype=np.float64) * (math.log(10000.0) / embed_dim))
+    table = np.zeros((block_size, embed_dim), np.float64)
+    table[:, 0::2] = np.sin(pos * omega)
+    table[:, 1::2] = np.cos(pos * omega)[:, : embed_dim // 2]
+    return table.astype(np.float32)
+
+
+def _dense(features: int, name: str | None = None, use_bias: bool = True) -> nn.Dense:
+    return nn.Dense(features, use_bias=use_bias, kernel_init=_init, bias_init=nn.initializers.zeros, name=name)
+
+
+def _layer_norm(name: str | None = None) -> nn.LayerNorm:
+    return nn.LayerNorm(epsilon=LN_EPS, use_fast_variance=False, name=name)
+
+
+class CausalSelfAttention(nn.Module):
+    """T2M-GPT's CausalCrossConditionalSelfAttention (its `mask` buffer is the causal mask)."""
+
+    embed_dim: int
+    n_head: int
+    dropout: float = 0.1
+
+    @nn.compact
+    def __call__(self, x: Array, deterministic: bool = True, cache=None, position=None):
+        """x (B, T, E) -> (y (B, T, E), cache). With a cache (k, v) each (B, block, H, D), x is the
+        single position `position` and the cache comes back with it written in."""
+        b, t, e = x.shape
+        h = self.n_head
+        d = e // h
+        split = lambda y: y.reshape(b, t, h, d)  # noqa: E731
+        q = split(_dense(e, "query")(x))
+        k = split(_dense(e, "key")(x))
+        v = split(_dense(e, "value")(x))
+        if cache is None:
+            keys, values = k, v
+            mask = jnp.tril(jnp.ones((t, t), bool))
+        else:
+            keys = jax.lax.dynamic_update_slice(cache[0], k.astype(cache[0].dtype), (0, position, 0, 0))
+            values = jax.lax.dynamic_update_slice(cache[1], v.astype(cache[1].dtype), (0, position, 0, 0))
+            cache = (keys, values)
+            mask = (jnp.arange(keys.shape[1]) <= position)[None, :]
+        att = jnp.einsum("bqhd,bkhd->bhqk", q, keys) * (1.0 / math.sqrt(d))
+        att = jnp.where(mask[None, None], att, -jnp.inf)
+        att = jax.nn.softmax(att, axis=-1)
+        att = nn.Dropout(self.dropout)(att, deterministic=deterministic)
+        y = jnp.einsum("bhqk,bkhd->bqhd", att, values).reshape(b, t, e)
+        y = nn.Dropout(self.dropout)(_dense(e, "proj")(y), deterministic=deterministic)
+        return y, cache
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: x + Attn(LN1 x), then x + MLP(LN2 x)."""
+
+    embed_dim: int
+    n_head: int
+    fc_rate: int = 4
+    dropout: float = 0.1
+
+    @nn.compact
+    def __call__(self, x: Array, deterministic: bool = True, cache=None, position=None):
+        a, cache = CausalSelfAttention(self.embed_dim, self.n_head, self.dropout, name="attn")(
+            _layer_norm("ln1")(x), deterministic, cache, position)
+        x = x + a
+        m = _dense(self.fc_rate * self.embed_dim, "mlp_0")(_layer_norm("ln2")(x))
+        m = _dense(self.embed_dim, "mlp_2")(nn.gelu(m, approximate=False))  # torch nn.GELU(): exact erf
+        x = x + nn.Dropout(self.dropout)(m, deterministic=deterministic)
+        return x, cache
+
+
+def _blocks(module: nn.Module, n: int) -> list[Block]:
+    """Blocks assigned in setup as `self.blocks`: Flax names them blocks_0, blocks_1, ..."""
+    return [Block(module.embed_dim, module.n_head, module.fc_rate, module.dropout) for _ in range(n)]
+
+
+class CrossCondTransBase(nn.Module):
+    num_codes: int
+    embed_dim: int
+    clip_dim: int
+    block_size: int
+    num_layers: int
+    n_head: int
+    fc_rate: int
+    dropout: float
+
+    def setup(self):
+        self.tok_emb = nn.Embed(self.num_codes + 2, self.embed_dim, embedding_init=_init)
+        self.cond_emb = _dense(self.embed_dim)
+        self.blocks = _blocks(self, self.num_layers)
+
+    def __call__(self, clip: Array, idx: Array, deterministic: bool = True) -> Array:
+        cond = self.cond_emb(clip)[:, None, :]
+        x = jnp.concatenate([cond, self.tok_emb(idx).astype(cond.dtype)], axis=1)  # idx may be empty
+        x = x + jnp.asarray(sinusoid_table(self.block_size, self.embed_dim))[: x.shape[1]].astype(x.dtype)
+        for block in self.blocks:
+            x, _ = block(x, deterministic)
+        return x
+
+    def step(self, token: Array, clip: Array, position: Array, caches):
+        """One position: the text slot when position == 0, else tok_emb(token) -> (B, 1, E)."""
+        cond = self.cond_emb(clip)
+        x = jnp.where(position == 0, cond, self.tok_emb(token).astype(cond.dtype))[:, None, :]
+        table = jnp.asarray(sinusoid_table(self.block_size, self.embed_dim))
+        x = x + jax.lax.dynamic_slice_in_dim(table, position, 1, axis=0)[None].astype(x.dtype)
+        new = []
+        for block, cache in zip(self.blocks, caches):
+            x, cache = block(x, True, cache, position)
+            new.append(cache)
+        return x, new
+
+
+class CrossCondTransHead(nn.Module):
+    num_codes: int
+    embed_dim: int
+    num_layers: int
+    n_head: int
+    fc_rate: int
+    dropout: float
+
+    def setup(self):
+        self.blocks = _blocks(self, self.num_layers)
+        self.ln_f = _layer_norm()
+        self.head = _dense(self.num_codes + 1, use_bias=False)
+
+    def __call__(self, x: Array, deterministic: bool = True) -> Array:
+        for block in self.blocks:
+            x, _ = block(x, deterministic)
+        return self.head(self.ln_f(x))
+
+    def step(self, x: Array, position: Array, caches):
+        new = []
+        for block, cache in zip(self.blocks, caches):
+            x, cache = block(x, True, cache, position)
+            new.append(cache)
+        return self.head(self.ln_f(x)), new
+
+
+class Text2MotionTransformer(nn.Module):
+    """(clip (B, clip_dim), codes (B, L), L <= block_size - 1) -> logits (B, L + 1, K + 1).
+
+    Logit position j predicts token j: position 0 (the text slot) predicts the first code.
+    Dropout needs a 'dropout' PRNG stream when `deterministic=False`.
+    """
+
+    num_codes: int = 512
+    embed_dim: int = 1024
+    clip_dim: int = 512
+    block_size: int = 51
+    num_layers: int = 9
+    n_head: int = 16
+    fc_rate: int = 4
+    dropout: float = 0.1
+
+    def setup(self):
+        self.trans_base = CrossCondTransBase(self.num_codes, self.embed_dim, self.clip_dim, self.block_size,
+                                             self.num_layers, self.n_head, self.fc_rate, self.dropout)
+        self.trans_head = CrossCondTransHead(self.num_codes, self.embed_dim, self.num_layers, self.n_head,
+                                             self.fc_rate, self.dropout)
+
+    def __call__(self, clip: Array, idx: Array, deterministic: bool = True) -> Array:
+        if idx.shape[1] > self.block_size - 1:
+            raise ValueError(f"at most block_size - 1 = {self.block_size - 1} tokens, got {idx.shape[1]}")
+        return self.trans_head(self.trans_base(clip, idx, deterministic), deterministic)
+
+    def step(self, token: Array, clip: Array, position: Array, cache: dict):
+        """Logits (B, K + 1) at `position`, given the previous token (ignored at position 0)."""
+        x, base = self.trans_base.step(token, clip, position, cache["trans_base"])
+        logits, head = self.trans_head.step(x, position, cache["trans_head"])
+        return logits[:, 0], {"trans_base": base, "trans_head": head}
+
+
+def build_model(cfg: GPTConfig) -> Text2MotionTransformer:
+    return Text2MotionTransformer(**dataclasses.asdict(cfg.validate()))
+
+
+def config_of(model: Text2MotionTransformer) -> GPTConfig:
+    return GPTConfig(**{f.name: getattr(model, f.name) for f in dataclasses.fields(GPTConfig)})
+
+
+def init_cache(model: Text2MotionTransformer, batch: int, dtype=jnp.float32) -> dict:
+    """Zero key/value caches: per block a pair (B, block_size, n_head, head_dim)."""
+    d = model.embed_dim // model.n_head
+    shape = (batch, model.block_size, model.n_head, d)
+    pairs = lambda: [(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype)) for _ in range(model.num_layers)]  # noqa: E731
+    return {"trans_base": pairs(), "trans_head": pairs()}
+
+
+def init_params(model: Text2MotionTransformer, key: Array) -> dict:
+    clip = jnp.zeros((1, model.clip_dim), jnp.float32)
+    return model.init({"params": key}, clip, jnp.zeros((1, 1), jnp.int32))["params"]
+
+
+def param_shapes(model: Text2MotionTransformer) -> dict:
+    """Abstract params (jax.eval_shape: no memory is allocated)."""
+    return jax.eval_shape(lambda: init_params(model, jax.random.key(0)))
+
+
+@partial(jax.jit, static_argnames=("model",))
+def logits(params: dict, clip: Array, idx: Array, model: Text2MotionTransformer) -> Array:
+    """Eval-mode logits (B, L + 1, K + 1); one compile per (B, L)."""
+    return model.apply({"params": params}, clip, idx)
