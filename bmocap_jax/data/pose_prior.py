@@ -1,0 +1,153 @@
+"""Reading the Akhter & Black pose-prior files into a `PosePrior` pytree.
+
+The prior folder holds `jointAngleModel_v2.mat` (the model) and `staticPose.mat` (the static
+pose whose bone vectors and helper vector the child frames use); `testPose.mat` (a valid test
+pose S1) is optional. The folder is given explicitly or by the environment variable
+`BMOCAP_POSE_PRIOR_DIR`. The files are licensed for non-commercial research only (see the
+README that comes with them), so they are not part of the package.
+
+Without the files nothing is substituted silently: `load_pose_prior` raises a DataError that
+names the folder, the expected files and the explicit alternative, `resolve_prior("fallback")`
+(command line: `--prior fallback`), which returns `synthesis.prior.fallback_prior()`, a coarse
+per-bone cone prior documented there and in docs/synthesis.md.
+
+scipy loads the integer fields (jmp, chlds, prnts, edges) and the masks as uint8 (their storage
+type; MATLAB holds double and logical); they are cast before any arithmetic.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from bmocap_jax.errors import ConfigError, DataError
+from bmocap_jax.synthesis import prior as prior_lib
+from bmocap_jax.synthesis.prior import PosePrior, fallback_prior
+
+ENV_VAR = "BMOCAP_POSE_PRIOR_DIR"
+MODEL_FILE = "jointAngleModel_v2.mat"
+STATIC_FILE = "staticPose.mat"
+TEST_FILE = "testPose.mat"
+REQUIRED_FILES = (MODEL_FILE, STATIC_FILE)
+PRIOR_KINDS = ("akhter-black", "fallback")
+
+__all__ = [
+    "ENV_VAR", "PRIOR_KINDS", "fallback_prior", "load_pose_prior", "load_test_pose",
+    "prior_folder", "resolve_prior",
+]
+
+
+def _hint() -> str:
+    return (
+        f"expected {MODEL_FILE} and {STATIC_FILE} (Akhter & Black, CVPR 2015; non-commercial "
+        f"research terms) in a folder given by --prior-dir or ${ENV_VAR}; or ask explicitly for "
+        "the built-in coarse fallback (--prior fallback, fallback_prior()), which is NOT the "
+        "Akhter & Black model"
+    )
+
+
+def prior_folder(folder: str | os.PathLike | None = None) -> Path:
+    """The prior folder: the argument, else $BMOCAP_POSE_PRIOR_DIR; DataError if neither."""
+    if folder is None or str(folder) == "":
+        env = os.environ.get(ENV_VAR, "")
+        if not env:
+            raise DataError(f"no pose-prior folder given: {_hint()}")
+        folder = env
+    path = Path(folder)
+    if not path.is_dir():
+        raise DataError(f"pose-prior folder {path} does not exist: {_hint()}")
+    missing = [name for name in REQUIRED_FILES if not (path / name).is_file()]
+    if missing:
+        raise DataError(f"pose-prior folder {path} lacks {', '.join(missing)}: {_hint()}")
+    return path
+
+
+def _loadmat(path: Path) -> dict:
+    import scipy.io as sio
+
+    try:
+        return sio.loadmat(path)
+    except Exception as exc:
+        raise DataError(f"{path}: unreadable MAT file ({type(exc).__name__}: {exc})") from exc
+
+
+def _field(mat: dict, name: str, path: Path) -> np.ndarray:
+    if name not in mat:
+        raise DataError(f"{path}: field {name!r} is missing")
+    return mat[name]
+
+
+def _cell(cells: np.ndarray, k: int, shape: tuple[int, ...], name: str, path: Path) -> np.ndarray:
+    arr = np.asarray(cells[0, k])
+    if arr.shape != shape:
+        raise DataError(f"{path}: {name} cell {k} has shape {arr.shape}, expected {shape}")
+    return arr
+
+
+def _check_structure(model: dict, path: Path) -> None:
+    chlds = _field(model, "chlds", path).astype(np.int64).ravel() - 1
+    prnts = _field(model, "prnts", path).astype(np.int64).ravel() - 1
+    edges = _field(model, "edges", path).astype(np.int64) - 1
+    jmp = float(np.asarray(_field(model, "jmp", path), np.float64).ravel()[0])
+    if tuple(chlds) != prior_lib.CHILD_BONES or tuple(prnts) != prior_lib.PARENT_BONES:
+        raise DataError(f"{path}: chlds/prnts {chlds + 1}/{prnts + 1} differ from the released model")
+    if [tuple(e) for e in edges.tolist()] != list(prior_lib.EDGES):
+        raise DataError(f"{path}: edges differ from the released 17-joint skeleton")
+    if jmp != 3.0:
+        raise DataError(f"{path}: bin width jmp = {jmp}, expected 3 degrees")
+
+
+def load_pose_prior(folder: str | os.PathLike | None = None) -> PosePrior:
+    """Load the Akhter & Black prior from `folder` (else $BMOCAP_POSE_PRIOR_DIR)."""
+    root = prior_folder(folder)
+    model_path, static_path = root / MODEL_FILE, root / STATIC_FILE
+    model = _loadmat(model_path)
+    static = _loadmat(static_path)
+    _check_structure(model, model_path)
+    grid = prior_lib.GRID
+    sprd = _field(model, "angleSprd", model_path)
+    planes = _field(model, "sepPlane", model_path)
+    e2 = _field(model, "E2", model_path)
+    bounds = _field(model, "bounds", model_path)
+    occupancy = {k: _cell(sprd, k, grid, "angleSprd", model_path).astype(bool) for k in prior_lib.FIRST_LEVEL_CELLS}
+    plane_t = {k: _cell(planes, k, grid + (4,), "sepPlane", model_path).astype(np.float64) for k in prior_lib.SECOND_LEVEL_CELLS}
+    e2_t = {k: _cell(e2, k, grid + (3,), "E2", model_path).astype(np.float64) for k in prior_lib.SECOND_LEVEL_CELLS}
+    bounds_t = {k: _cell(bounds, k, grid + (4,), "bounds", model_path).astype(np.float64) for k in prior_lib.SECOND_LEVEL_CELLS}
+    helper = np.asarray(_field(static, "a", static_path), np.float64)
+    di = np.asarray(_field(static, "di", static_path), np.float64)
+    if helper.size != 3 or di.shape != (3, 16):
+        raise DataError(f"{static_path}: a {helper.shape} / di {di.shape}, expected (3, 1) / (3, 16)")
+    return prior_lib.build_prior(occupancy, plane_t, e2_t, bounds_t, helper.ravel(), di.T, prior_lib.AKHTER_BLACK)
+
+
+def load_test_pose(folder: str | os.PathLike | None = None) -> np.ndarray:
+    """testPose.mat's S1 as (17, 3) float64 (rows = joints in the prior's order)."""
+    root = prior_folder(folder)
+    path = root / TEST_FILE
+    if not path.is_file():
+        raise DataError(f"{path} not found (the optional test pose of the prior)")
+    s1 = np.asarray(_field(_loadmat(path), "S1", path), np.float64)
+    if s1.shape != (3, 17):
+        raise DataError(f"{path}: S1 has shape {s1.shape}, expected (3, 17)")
+    return s1.T
+
+
+def load_static_pose(folder: str | os.PathLike | None = None) -> np.ndarray:
+    """staticPose.mat's Si as (17, 3) float64."""
+    path = prior_folder(folder) / STATIC_FILE
+    si = np.asarray(_field(_loadmat(path), "Si", path), np.float64)
+    if si.shape != (3, 17):
+        raise DataError(f"{path}: Si has shape {si.shape}, expected (3, 17)")
+    return si.T
+
+
+def resolve_prior(kind: str = "akhter-black", folder: str | os.PathLike | None = None) -> PosePrior:
+    """The prior a command asked for: "akhter-black" (the files; DataError if missing) or
+    "fallback" (the built-in cone prior, only ever by this explicit name)."""
+    if kind == "fallback":
+        return fallback_prior()
+    if kind != "akhter-black":
+        raise ConfigError(f"unknown prior {kind!r}; choose one of {', '.join(PRIOR_KINDS)}")
+    return load_pose_prior(folder)

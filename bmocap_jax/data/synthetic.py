@@ -1,0 +1,144 @@
+"""`bmocap synth`: a synthetic dataset in the HumanML3D layout, written in resumable shards.
+
+OUT/
+  new_joint_vecs/ID.npy, new_joints/ID.npy   64-row synthetic motions (IDs syn_SSSSS_KKKK)
+  shards/SSSSS.json                          written last, after all of a shard's clips: a shard
+                                             with this file is complete and is skipped on re-runs
+  all.txt, train.txt, Mean.npy, Std.npy      written when every shard is complete
+  provenance.json                            config, seed, prior, source clips, retention, counts
+  provenance/SSSSS.npz                       per motion: source clip, generations, prior scores
+
+Source clips are split into fixed shards of `shard_clips` clips in the order of the source
+split. Each clip's randomness derives from (seed, its index in the split), so a shard gives the
+same motions whenever it runs; an interrupted shard is recomputed whole (its files are written
+atomically, and its manifest only after them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from bmocap_jax import rng
+from bmocap_jax.configs import base as config_base
+from bmocap_jax.data import humanml3d as layout
+from bmocap_jax.data import io
+from bmocap_jax.errors import DataError
+from bmocap_jax.features.normalization import group_averaged_stats
+from bmocap_jax.synthesis import pipeline
+from bmocap_jax.synthesis.evolution import EvolutionParams
+from bmocap_jax.training.logging import library_versions
+
+SHARDS_DIR = "shards"
+PROVENANCE_DIR = "provenance"
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthConfig:
+    synthesis: pipeline.SynthesisParams = pipeline.SynthesisParams()
+    evolution: EvolutionParams = EvolutionParams()
+    split: str = "train"  # source clips
+    shard_clips: int = 32
+    seed: int = 111
+
+
+def shard_manifest(out: Path, shard: int) -> Path:
+    return out / SHARDS_DIR / f"{shard:05d}.json"
+
+
+def _recover_fn(trajectory: Path | None):
+    if trajectory is None:
+        return None
+    from bmocap_jax.training.trajectory import load_trajectory_model, recover_trajectory
+
+    model = load_trajectory_model(trajectory)
+    return lambda feats: recover_trajectory(model, feats, replace=("root_rot_velocity", "root_linear_velocity"))
+
+
+def synthesize_dataset(
+    data: str | Path,
+    out: str | Path,
+    cfg: SynthConfig,
+    prior,
+    trajectory: str | Path | None = None,
+    progress: bool = True,
+    max_shards: int | None = None,
+) -> dict:
+    """Run (or resume) synthesis from DATA into OUT; returns a summary."""
+    from tqdm import tqdm
+
+    data, out = Path(data), Path(out)
+    loaded = layout.load_split(data, cfg.split, features=False, joints=True, min_frames=2)
+    if not loaded.clips:
+        raise DataError(f"{data} [{cfg.split}]: no source clips ({loaded.summary()})")
+    clips = loaded.clips
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"synth": config_base.to_dict(cfg), "source": str(data), "prior": prior.name,
+              "trajectory": None if trajectory is None else str(trajectory)}
+    previous = out / "provenance.json"
+    if previous.is_file():
+        saved = json.loads(previous.read_text()).get("config", {})
+        changed = config_base.diff(saved, config)
+        if changed:
+            raise DataError(f"{out} was synthesised with other settings ({'; '.join(changed)}); use another OUT")
+    io.write_json(previous, {"config": config, "complete": False, "versions": library_versions()})
+    recover = _recover_fn(None if trajectory is None else Path(trajectory))
+    shards = [list(range(i, min(i + cfg.shard_clips, len(clips)))) for i in range(0, len(clips), cfg.shard_clips)]
+    todo = [s for s in range(len(shards)) if not shard_manifest(out, s).is_file()]
+    if max_shards is not None:
+        todo = todo[:max_shards]
+    key = rng.root_key(cfg.seed)
+    for shard in tqdm(todo, desc="synth shards", disable=not progress):
+        members = shards[shard]
+        result = pipeline.synthesize(key, [clips[i].joints for i in members], cfg.synthesis, cfg.evolution, prior,
+                                     recover, clip_indices=np.array(members))
+        ids = [f"syn_{shard:05d}_{k:04d}" for k in range(result["features"].shape[0])]
+        for k, clip_id in enumerate(ids):
+            layout.write_clip(out, clip_id, joints=result["new_joints"][k], features=result["features"][k])
+        buf_path = out / PROVENANCE_DIR / f"{shard:05d}.npz"
+        with io.atomic_path(buf_path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, source=np.array([clips[members[g]].id for g in result["group"]]),
+                         **{k: result[k] for k in ("start_generation", "end_generation", "start_score", "end_score")})
+        stats = result["stats"]
+        io.write_json(shard_manifest(out, shard), {
+            "shard": shard, "ids": ids, "sources": [clips[i].id for i in members],
+            "source_poses": result["source_poses"].tolist(), "population": result["population"].tolist(),
+            "motions_wanted": result["wanted"].tolist(), "candidates": int(stats.candidates.sum()),
+            "kept": int(stats.kept.sum()), "population_per_generation": stats.total_population.tolist(),
+        })
+    return finalize(out, len(shards), config, len(clips), sum(c.num_frames for c in clips))
+
+
+def finalize(out: Path, num_shards: int, config: dict, source_clips: int, source_frames: int) -> dict:
+    """When every shard is complete: split files, Mean/Std and the provenance summary."""
+    manifests = [shard_manifest(out, s) for s in range(num_shards)]
+    done = [json.loads(m.read_text()) for m in manifests if m.is_file()]
+    summary = {"shards": num_shards, "complete_shards": len(done), "source_clips": source_clips,
+               "source_frames": source_frames, "out": str(out)}
+    if len(done) < num_shards:
+        summary["complete"] = False
+        return summary
+    ids = [i for m in done for i in m["ids"]]
+    layout.write_split(out, "all", ids)
+    layout.write_split(out, "train", ids)
+    candidates = sum(m["candidates"] for m in done)
+    kept = sum(m["kept"] for m in done)
+    per_gen = np.sum([m["population_per_generation"] for m in done], axis=0)
+    sample = ids[:: max(1, len(ids) // 2000)]  # statistics from an even sample of clips
+    feats = np.concatenate([layout.load_features(out, i) for i in sample])
+    mean, std = group_averaged_stats(feats)
+    layout.write_mean_std(out, mean, std)
+    rows = len(ids) * (config["synth"]["synthesis"]["frames"] - 1)
+    summary.update({
+        "complete": True, "motions": len(ids), "frames": rows, "multiplier_achieved": rows / max(source_frames, 1),
+        "candidates": candidates, "kept": kept, "retention": kept / candidates if candidates else float("nan"),
+        "population_per_generation": per_gen.tolist(),
+        "growth_per_generation": (per_gen[1:] / np.maximum(per_gen[:-1], 1)).round(4).tolist(),
+    })
+    io.write_json(out / "provenance.json", {"config": config, "complete": True, "summary": summary,
+                                           "versions": library_versions()})
+    return summary

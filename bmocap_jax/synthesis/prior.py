@@ -1,0 +1,447 @@
+"""The Akhter & Black (CVPR 2015) pose-conditioned joint-angle prior, as pure jnp.
+
+Two checks share one immutable table pytree, `PosePrior`:
+
+1. `check_akhter17`: the ORIGINAL check (`isvalid` of the released MATLAB code) on the prior's
+   own 17-joint skeleton, a pose (17, 3) with one row per joint in the prior's order
+   (0 belly/root, 1 neck hub, 2-4 R shoulder/elbow/wrist, 5-7 L shoulder/elbow/wrist, 8 head,
+   9-12 R hip/knee/ankle/foot, 13-16 L hip/knee/ankle/foot). Output: 16 flags, one per bone of
+   `EDGES`. Rules (see the facts document, section 1):
+
+   * bone vector = parent joint minus child joint;
+   * torso bones 0, 1, 4, 8, 12 are always valid;
+   * first-level bones (R/L upper arm, head, R/L thigh; model cells 0, 2, 4, 5, 8) are
+     expressed in a torso frame (shoulder vector for the arms and the head, hip vector for the
+     thighs, back-bone = belly - neck) and valid iff their (theta, phi) bin is occupied;
+   * second-level bones (forearms, shins, and the feet, which hang off the shins; cells 1, 3, 6,
+     7, 9, 10) are expressed in a child frame built on the frame of the previous model cell
+     (so each foot is built on its shin's frame: the chained foot frame) and tested against the
+     separating plane and 2D bounds stored at the **parent** bone's bin: invalid if the plane
+     is missing (NaN), if n.b + d > 0, or if the projection leaves the inclusive bounds;
+   * bins by floor: floor((theta_deg + 180) / 3), floor((phi_deg + 90) / 3);
+   * a NaN foot (the readme allows "no feet") is valid unless the shin's plane is NaN, exactly
+     as the MATLAB code behaves; a bone whose parent direction is not finite is invalid.
+
+   The check is invariant to rotation, uniform scale and translation, and not to reflection.
+
+2. `check_humanml22`: the adapter the paper describes, for HumanML3D (22, 3) joints, giving 13
+   flags for the exchangeable bones B0..B12 (`bones.LIMB_BONES`) and a validity score 0..13.
+   Mapping choices (the paper leaves them open; see docs/synthesis.md):
+
+   * coordinates: HumanML3D (x, y, z) -> prior (x, z, y) (`bones.REFLECT`), the determinant -1
+     map EvoSkeleton also uses; any other axis swap gives the same flags;
+   * joints (prior <- HumanML3D): belly <- pelvis 0, hub <- spine3 9, R shoulder/elbow/wrist <-
+     17/19/21, L <- 16/18/20, R hip/knee/ankle/foot <- 2/5/8/11, L <- 1/4/7/10 (labels kept);
+   * head: `head_bone="neck"` (default) tests the paper's neck->head bone, placing the prior's
+     head joint at spine3 + (head - neck); `"spine3"` tests spine3->head, the prior's own layout;
+   * the three torso frames are those of `bones` (F_up, F_low, and F_col for the collars);
+   * B1/B4 (collar->shoulder) have no table in the prior: `collar_rule="valid"` (default)
+     counts them valid; `"occupancy"` tests them in F_col against the upper-arm masks (cell 0
+     for the right, cell 2 for the left);
+   * flag order B0..B12 <- prior bones 7, (B1), 2, 3, (B4), 5, 6, 9, 10, 11, 13, 14, 15.
+
+All checks are jitted and vmapped over any leading batch axes (batches are padded to
+power-of-two buckets so that only a few sizes are ever compiled). `fallback_prior()` builds a
+documented stand-in with the same layout for machines without the .mat files; it is never used
+unless asked for by name.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bmocap_jax.skeleton import bones
+
+Array = jax.Array
+
+AKHTER_BLACK = "akhter_black_2015"
+FALLBACK = "fallback_cones_v1"
+
+EDGES: tuple[tuple[int, int], ...] = (
+    (0, 1), (1, 2), (2, 3), (3, 4), (1, 5), (5, 6), (6, 7), (1, 8),
+    (0, 9), (9, 10), (10, 11), (11, 12), (0, 13), (13, 14), (14, 15), (15, 16),
+)
+BONE_NAMES: tuple[str, ...] = (
+    "back-bone", "R-shldr", "R-Uarm", "R-Larm", "L-shldr", "L-Uarm", "L-Larm", "head",
+    "R-hip", "R-Uleg", "R-Lleg", "R-feet", "L-hip", "L-Uleg", "L-Lleg", "L-feet",
+)
+CHILD_BONES: tuple[int, ...] = (2, 3, 5, 6, 7, 9, 10, 11, 13, 14, 15)  # bone tested by cell k
+PARENT_BONES: tuple[int, ...] = (1, 2, 4, 5, 1, 8, 9, 10, 12, 13, 14)  # its parent bone
+FIRST_LEVEL_CELLS: tuple[int, ...] = (0, 2, 4, 5, 8)
+SECOND_LEVEL_CELLS: tuple[int, ...] = (1, 3, 6, 7, 9, 10)
+HIP_CELLS: tuple[int, ...] = (5, 8)
+TORSO_BONES: tuple[int, ...] = (0, 1, 4, 8, 12)
+NUM_CELLS = 11
+NUM_PRIOR_JOINTS = 17
+NUM_PRIOR_BONES = 16
+
+# HumanML3D adapter.
+HUMANML_TO_PRIOR: tuple[int, ...] = (0, 9, 17, 19, 21, 16, 18, 20, 15, 2, 5, 8, 11, 1, 4, 7, 10)
+LIMB_TO_PRIOR_BONE: tuple[int, ...] = (7, -1, 2, 3, -1, 5, 6, 9, 10, 11, 13, 14, 15)
+COLLAR_CELLS = {1: 0, 4: 2}  # B1 -> R upper-arm mask, B4 -> L upper-arm mask ("occupancy" rule)
+COLLAR_RULES = ("valid", "occupancy")
+HEAD_BONES = ("neck", "spine3")
+MAX_SCORE = bones.NUM_LIMB_BONES
+
+GRID = (bones.NUM_THETA_BINS, bones.NUM_PHI_BINS)
+
+
+@flax.struct.dataclass
+class PosePrior:
+    """The prior's tables as an immutable pytree (float32 / bool jnp arrays).
+
+    occupancy: (11, 121, 61) bool; the masks of the first-level cells (other cells all False).
+    plane: (11, 121, 61, 4) separating planes (n, d) with |n| = 1, indexed by the parent's bin.
+    plane_ok: (11, 121, 61) bool; False where the stored plane is missing (NaN).
+    plane_axes: (11, 121, 61, 2, 3) the in-plane axes (columns 2 and 3 of Gram-Schmidt of
+      (n, E2, n x E2)) onto which the child is projected.
+    bounds: (11, 121, 61, 4) (min1, max1, min2, max2) of that projection.
+    helper: (3,) the prior's vector `a`; static_bones: (16, 3) bone vectors of the static pose.
+    name: which prior this is (AKHTER_BLACK or FALLBACK); static.
+    """
+
+    occupancy: Array
+    plane: Array
+    plane_ok: Array
+    plane_axes: Array
+    bounds: Array
+    helper: Array
+    static_bones: Array
+    name: str = flax.struct.field(pytree_node=False, default=AKHTER_BLACK)
+
+    @property
+    def frame_spec(self) -> bones.FrameSpec:
+        """Helper and rest vectors for the local bone frames of `skeleton.bones`."""
+        rest = [jnp.zeros(3, jnp.float32)] * bones.NUM_LIMB_BONES
+        for b, parent in enumerate(bones.PARENT_LIMB):
+            if parent >= 0:
+                rest[b] = self.static_bones[LIMB_TO_PRIOR_BONE[parent]]
+        return bones.FrameSpec(helper=self.helper, rest=jnp.stack(rest))
+
+
+def _gram_schmidt_np(cols: np.ndarray) -> np.ndarray:
+    """Column Gram-Schmidt of (..., 3, 3) float64 arrays."""
+    out = np.zeros_like(cols)
+    for i in range(3):
+        v = cols[..., :, i].copy()
+        for j in range(i):
+            v -= np.sum(out[..., :, j] * cols[..., :, i], axis=-1, keepdims=True) * out[..., :, j]
+        out[..., :, i] = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return out
+
+
+def build_prior(
+    occupancy: dict[int, np.ndarray],
+    planes: dict[int, np.ndarray],
+    e2: dict[int, np.ndarray],
+    bounds: dict[int, np.ndarray],
+    helper: np.ndarray,
+    static_bones: np.ndarray,
+    name: str,
+) -> PosePrior:
+    """Assemble a PosePrior from per-cell NumPy tables (float64 math, float32 storage).
+
+    occupancy[k] (121, 61) for k in FIRST_LEVEL_CELLS; planes[k] (121, 61, 4) raw (n, d) with any
+    norm, e2[k] (121, 61, 3), bounds[k] (121, 61, 4) for k in SECOND_LEVEL_CELLS.
+    """
+    occ = np.zeros((NUM_CELLS,) + GRID, bool)
+    plane = np.full((NUM_CELLS,) + GRID + (4,), np.nan)
+    axes = np.full((NUM_CELLS,) + GRID + (2, 3), np.nan)
+    bnd = np.full((NUM_CELLS,) + GRID + (4,), np.nan)
+    for k in FIRST_LEVEL_CELLS:
+        occ[k] = np.asarray(occupancy[k]) != 0
+    for k in SECOND_LEVEL_CELLS:
+        q = np.asarray(planes[k], np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q = q / np.linalg.norm(q[..., :3], axis=-1, keepdims=True)
+            n = q[..., :3]
+            e = np.asarray(e2[k], np.float64)
+            t = _gram_schmidt_np(np.stack([n, e, np.cross(n, e)], axis=-1))
+        plane[k] = q
+        axes[k] = np.swapaxes(t[..., :, 1:], -1, -2)
+        bnd[k] = np.asarray(bounds[k], np.float64)
+    ok = np.isfinite(plane).all(-1) & np.isfinite(axes).all((-1, -2)) & np.isfinite(bnd).all(-1)
+    return PosePrior(
+        occupancy=jnp.asarray(occ),
+        plane=jnp.asarray(np.where(ok[..., None], plane, 0.0), jnp.float32),
+        plane_ok=jnp.asarray(ok),
+        plane_axes=jnp.asarray(np.where(ok[..., None, None], axes, 0.0), jnp.float32),
+        bounds=jnp.asarray(np.where(ok[..., None], bnd, 0.0), jnp.float32),
+        helper=jnp.asarray(np.asarray(helper, np.float64).reshape(3), jnp.float32),
+        static_bones=jnp.asarray(np.asarray(static_bones, np.float64).reshape(16, 3), jnp.float32),
+        name=name,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# The fallback prior.
+
+# First-level cones in the torso frame (axis 1 = subject's left -> right, axis 2 = down,
+# axis 3 = backward), for the bone vector parent - child: (centre direction, half-angle degrees).
+FALLBACK_CONES: dict[int, tuple[tuple[float, float, float], float]] = {
+    0: ((-0.3, -0.6, 0.7), 110.0),  # R upper arm (shoulder - elbow): hanging/forward, 110 deg
+    2: ((0.3, -0.6, 0.7), 110.0),  # L upper arm
+    4: ((0.0, 1.0, 0.15), 50.0),  # head (neck - head points down): 50 deg around upright
+    5: ((0.0, -0.7, 0.7), 80.0),  # R thigh (hip - knee): centred at 45 deg flexion, 80 deg
+    8: ((0.0, -0.7, 0.7), 80.0),  # L thigh
+}
+# Second-level: the child bone must lie within this angle of its parent bone (the local axis 1):
+# elbows and knees bend at most 150 degrees, the ankle-foot bone makes at most 130 degrees with
+# the shin (parent - child signs: a straight limb is 0 degrees).
+FALLBACK_MAX_BEND: dict[int, float] = {1: 150.0, 3: 150.0, 6: 150.0, 7: 130.0, 9: 150.0, 10: 130.0}
+
+
+def _cell_centres() -> np.ndarray:
+    """(121, 61, 3) unit directions of the bin centres."""
+    theta = np.radians(-180.0 + bones.BIN_DEG * (np.arange(GRID[0]) + 0.5))
+    phi = np.radians(-90.0 + bones.BIN_DEG * (np.arange(GRID[1]) + 0.5))
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    return np.stack([np.cos(p) * np.cos(t), np.cos(p) * np.sin(t), np.sin(p)], axis=-1)
+
+
+def fallback_prior() -> PosePrior:
+    """A built-in joint-range prior with the PosePrior layout, for use **only when asked for**.
+
+    It is not the Akhter & Black model: first-level bones are valid inside a fixed cone per bone
+    (`FALLBACK_CONES`, bin centre within the half-angle; bins beyond +180 / +90 degrees stay
+    empty as in the real tables), second-level bones within a maximum bend from their parent
+    bone (`FALLBACK_MAX_BEND`), independent of the parent's bin; the bounds are [-1, 1] (no
+    limit). The helper is (0, 0, 1) and the static bones are (0, 1, 0), so that child frames
+    are always defined. Its flags carry no anatomical data; results made with it must say so.
+    """
+    centres = _cell_centres()
+    occupancy = {}
+    for k, (centre, half_angle) in FALLBACK_CONES.items():
+        c = np.asarray(centre) / np.linalg.norm(centre)
+        occ = centres @ c >= np.cos(np.radians(half_angle))
+        occ[-1, :] = False
+        occ[:, -1] = False
+        occupancy[k] = occ
+    planes, e2, bnd = {}, {}, {}
+    for k, max_bend in FALLBACK_MAX_BEND.items():
+        planes[k] = np.broadcast_to(np.array([-1.0, 0.0, 0.0, np.cos(np.radians(max_bend))]), GRID + (4,))
+        e2[k] = np.broadcast_to(np.array([0.0, 1.0, 0.0]), GRID + (3,))
+        bnd[k] = np.broadcast_to(np.array([-1.0, 1.0, -1.0, 1.0]), GRID + (4,))
+    static = np.tile(np.array([0.0, 1.0, 0.0]), (16, 1))
+    return build_prior(occupancy, planes, e2, bnd, np.array([0.0, 0.0, 1.0]), static, FALLBACK)
+
+
+# ---------------------------------------------------------------------------------------------
+# The original 17-joint check.
+
+
+def _bone_vectors17(pose: Array) -> Array:
+    parents = [p for p, _ in EDGES]
+    children = [c for _, c in EDGES]
+    return pose[..., parents, :] - pose[..., children, :]
+
+
+def _occupied(prior: PosePrior, k, local: Array) -> tuple[Array, tuple[Array, Array, Array]]:
+    tb, pb, finite = bones.angle_bins(local)
+    return jnp.logical_and(finite, prior.occupancy[k, tb, pb]), (tb, pb, finite)
+
+
+def _second_level_ok(prior: PosePrior, k: int, local: Array, parent_bins) -> Array:
+    """Plane + bounds test of a unit local vector, at the parent's bin (NaN local: passes)."""
+    tp, pp, finite = parent_bins
+    q = prior.plane[k, tp, pp]
+    axes = prior.plane_axes[k, tp, pp]
+    lo1, hi1, lo2, hi2 = (prior.bounds[k, tp, pp][..., i] for i in range(4))
+    side = jnp.sum(q[..., :3] * local, axis=-1) + q[..., 3]
+    u1 = jnp.sum(axes[..., 0, :] * local, axis=-1)
+    u2 = jnp.sum(axes[..., 1, :] * local, axis=-1)
+    fails = (side > 0) | (u1 < lo1) | (u1 > hi1) | (u2 < lo2) | (u2 > hi2)
+    return finite & prior.plane_ok[k, tp, pp] & ~fails
+
+
+def _unit(v: Array) -> Array:
+    return v / jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True))
+
+
+# The check, vectorised over cells: first-level cells, then the second-level cells whose frame
+# is built on a torso frame (stage A: forearms and shins), then those built on a shin's frame
+# (stage B: the feet, the chained foot frame).
+_FIRST = FIRST_LEVEL_CELLS
+_STAGE_A = (1, 3, 6, 9)
+_STAGE_B = (7, 10)
+_STAGE_B_PREV = (2, 3)  # position in _STAGE_A of the cell whose frame stage B builds on
+_SECOND = _STAGE_A + _STAGE_B
+_BIN_ORDER = _FIRST + _SECOND  # cells in the order their bones are binned
+
+
+def _check17(prior: PosePrior, pose: Array) -> Array:
+    """One pose (17, 3) -> (16,) bool (the rules of the module docstring, cells in parallel)."""
+    bvec = _bone_vectors17(pose)
+    shoulder = bones.torso_frame(bvec[4] - bvec[1], bvec[0])
+    hip = bones.torso_frame(bvec[12] - bvec[8], bvec[0])
+    torso_of_cell = lambda k: hip if k in HIP_CELLS else shoulder
+    first_frames = jnp.stack([torso_of_cell(k) for k in _FIRST])
+    prev_a = jnp.stack([torso_of_cell(k - 1) for k in _STAGE_A])
+    par_a = np.array([PARENT_BONES[k] for k in _STAGE_A])
+    frames_a = bones.child_frame(prev_a, _unit(bvec[par_a]), prior.static_bones[par_a], prior.helper)
+    par_b = np.array([PARENT_BONES[k] for k in _STAGE_B])
+    frames_b = bones.child_frame(frames_a[np.array(_STAGE_B_PREV)], _unit(bvec[par_b]), prior.static_bones[par_b], prior.helper)
+    frames = jnp.concatenate([first_frames, frames_a, frames_b])  # (11, 3, 3), _BIN_ORDER
+    tested = np.array([CHILD_BONES[k] for k in _BIN_ORDER])
+    local = _unit(bones.matTvec(frames, bvec[tested]))
+    tb, pb, finite = bones.angle_bins(local)
+    nf = len(_FIRST)
+    first_ok = finite[:nf] & prior.occupancy[jnp.asarray(_FIRST), tb[:nf], pb[:nf]]
+    position = {CHILD_BONES[k]: i for i, k in enumerate(_BIN_ORDER)}
+    parent_pos = jnp.asarray([position[PARENT_BONES[k]] for k in _SECOND])
+    second_ok = _second_level_ok(prior, jnp.asarray(_SECOND), local[nf:], (tb[parent_pos], pb[parent_pos], finite[parent_pos]))
+    flags = jnp.ones(NUM_PRIOR_BONES, bool)
+    flags = flags.at[tested[:nf]].set(first_ok)
+    return flags.at[tested[nf:]].set(second_ok)
+
+
+MIN_BUCKET = 256
+
+
+def bucket_size(n: int) -> int:
+    """Batch size a check is compiled for: the next power of two >= n (at least MIN_BUCKET)."""
+    return max(MIN_BUCKET, 1 << max(0, (int(n) - 1).bit_length()))
+
+
+def _bucketed(jitted, x, core: int, **static) -> Array:
+    """Flatten the leading axes of x, pad them to `bucket_size` (so that few batch sizes are
+    ever compiled), apply the jitted batch function, and restore the shape."""
+    x = jnp.asarray(x, jnp.float32)
+    lead = x.shape[: x.ndim - core]
+    flat = x.reshape((-1,) + x.shape[x.ndim - core :])
+    n = flat.shape[0]
+    if n == 0:
+        return jitted(jnp.zeros((1,) + flat.shape[1:], jnp.float32), **static)[:0].reshape(lead + (-1,))
+    size = bucket_size(n)
+    padded = jnp.concatenate([flat, jnp.broadcast_to(flat[:1], (size - n,) + flat.shape[1:])]) if size > n else flat
+    out = jitted(padded, **static)[:n]
+    return out.reshape(lead + out.shape[1:])
+
+
+@jax.jit
+def _check17_batch(prior: PosePrior, poses: Array) -> Array:
+    return jax.vmap(partial(_check17, prior))(poses)
+
+
+def check_akhter17(prior: PosePrior, poses: Array) -> Array:
+    """(..., 17, 3) poses in the prior's joint order (rows = joints) -> (..., 16) bool flags.
+
+    Jitted and vmapped; batches are padded to power-of-two buckets (`bucket_size`). Inside
+    other traced code use the per-pose `check_pose17`.
+    """
+    return _bucketed(partial(_check17_batch, prior), poses, 2)
+
+
+def check_pose17(prior: PosePrior, pose: Array) -> Array:
+    """Unjitted per-pose check (17, 3) -> (16,) bool, for use inside other traced functions."""
+    return _check17(prior, pose)
+
+
+# ---------------------------------------------------------------------------------------------
+# The HumanML3D-22 adapter.
+
+
+def humanml_to_prior17(joints: Array, head_bone: str = "neck") -> Array:
+    """(..., 22, 3) HumanML3D joints -> (..., 17, 3) prior pose (reflected coordinates)."""
+    if head_bone not in HEAD_BONES:
+        raise ValueError(f"head_bone must be one of {HEAD_BONES}, got {head_bone!r}")
+    q = bones.reflect(jnp.asarray(joints))
+    pose = q[..., list(HUMANML_TO_PRIOR), :]
+    if head_bone == "neck":
+        head = q[..., 9, :] + q[..., 15, :] - q[..., 12, :]
+        pose = pose.at[..., 8, :].set(head)
+    return pose
+
+
+def _collar_flags(prior: PosePrior, joints: Array) -> dict[int, Array]:
+    q = bones.reflect(joints)
+    frame = bones.torso_frames(q)["col"]
+    out = {}
+    for b, cell in COLLAR_CELLS.items():
+        parent, child = bones.LIMB_BONES[b]
+        local = _unit(bones.matTvec(frame, q[parent] - q[child]))
+        out[b], _ = _occupied(prior, cell, local)
+    return out
+
+
+def _check22(prior: PosePrior, joints: Array, collar_rule: str, head_bone: str) -> Array:
+    flags16 = _check17(prior, humanml_to_prior17(joints, head_bone))
+    collars = _collar_flags(prior, joints) if collar_rule == "occupancy" else {}
+    out = []
+    for b, pb in enumerate(LIMB_TO_PRIOR_BONE):
+        out.append(flags16[pb] if pb >= 0 else collars.get(b, jnp.array(True)))
+    return jnp.stack(out)
+
+
+@partial(jax.jit, static_argnames=("collar_rule", "head_bone"))
+def _check22_batch(prior: PosePrior, joints: Array, collar_rule: str, head_bone: str) -> Array:
+    return jax.vmap(partial(_check22, prior, collar_rule=collar_rule, head_bone=head_bone))(joints)
+
+
+def check_humanml22(prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck") -> Array:
+    """(..., 22, 3) HumanML3D joints -> (..., 13) bool flags for B0..B12 (jitted, vmapped,
+    bucketed like `check_akhter17`; per pose inside traced code: `score_single`)."""
+    if collar_rule not in COLLAR_RULES:
+        raise ValueError(f"collar_rule must be one of {COLLAR_RULES}, got {collar_rule!r}")
+    if head_bone not in HEAD_BONES:
+        raise ValueError(f"head_bone must be one of {HEAD_BONES}, got {head_bone!r}")
+    return _bucketed(partial(_check22_batch, prior), joints, 2, collar_rule=collar_rule, head_bone=head_bone)
+
+
+def validity_score(prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck") -> Array:
+    """(..., 22, 3) -> (...,) int32: number of valid bones among B0..B12 (0..13)."""
+    flags = check_humanml22(prior, joints, collar_rule=collar_rule, head_bone=head_bone)
+    return jnp.sum(flags.astype(jnp.int32), axis=-1)
+
+
+# Local-direction form of the adapter: B index -> model cell, and for second-level cells the B
+# index of the parent bone (whose bin selects the plane).
+LIMB_CELL: tuple[int, ...] = (4, -1, 0, 1, -1, 2, 3, 5, 6, 7, 8, 9, 10)
+LIMB_PARENT: tuple[int, ...] = (-1, -1, -1, 2, -1, -1, 5, -1, 7, 8, -1, 10, 11)
+
+
+def check_local(prior: PosePrior, directions: Array, collar_rule: str = "valid") -> Array:
+    """(13, 3) local limb directions of `skeleton.bones.to_local` -> (13,) bool flags.
+
+    The frames of `skeleton.bones` are the prior's frames (for head_bone="neck"), so a pose's
+    local directions are exactly the unit local vectors the check bins: this gives the flags of
+    `check_humanml22` without rebuilding the pose (as EvoSkeleton checks children before
+    rebuilding them). Equal to the joint form up to float rounding at bin and plane edges.
+    """
+    if collar_rule not in COLLAR_RULES:
+        raise ValueError(f"collar_rule must be one of {COLLAR_RULES}, got {collar_rule!r}")
+    tb, pb, finite = bones.angle_bins(directions)
+    first = np.array([b for b, c in enumerate(LIMB_CELL) if c in FIRST_LEVEL_CELLS])
+    second = np.array([b for b, c in enumerate(LIMB_CELL) if c in SECOND_LEVEL_CELLS])
+    cells_first = np.array([LIMB_CELL[b] for b in first])
+    cells_second = np.array([LIMB_CELL[b] for b in second])
+    parents = np.array([LIMB_PARENT[b] for b in second])
+    flags = jnp.ones(bones.NUM_LIMB_BONES, bool)
+    flags = flags.at[first].set(finite[first] & prior.occupancy[cells_first, tb[first], pb[first]])
+    ok = _second_level_ok(prior, cells_second, directions[second], (tb[parents], pb[parents], finite[parents]))
+    flags = flags.at[second].set(ok)
+    if collar_rule == "occupancy":
+        collars = np.array(sorted(COLLAR_CELLS))
+        cells = np.array([COLLAR_CELLS[b] for b in collars])
+        flags = flags.at[collars].set(finite[collars] & prior.occupancy[cells, tb[collars], pb[collars]])
+    return flags
+
+
+def score_local(prior: PosePrior, directions: Array, collar_rule: str = "valid") -> Array:
+    """(13, 3) local directions -> () int32 score (see `check_local`)."""
+    return jnp.sum(check_local(prior, directions, collar_rule).astype(jnp.int32))
+
+
+def score_single(prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck") -> Array:
+    """Unjitted per-pose score (22, 3) -> () int32, for use inside other traced functions."""
+    return jnp.sum(_check22(prior, joints, collar_rule, head_bone).astype(jnp.int32))
+
+
+def score_histogram(scores: np.ndarray) -> np.ndarray:
+    """(N,) scores -> (14,) counts of 0..13."""
+    return np.bincount(np.asarray(scores, np.int64).ravel(), minlength=MAX_SCORE + 1)[: MAX_SCORE + 1]

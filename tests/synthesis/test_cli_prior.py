@@ -1,0 +1,39 @@
+"""`bmocap prior check` on the shared data."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bmocap_jax.cli.main import main
+from bmocap_jax.data import pose_prior as prior_data
+
+
+def test_check_akhter17_and_humanml22(tmp_path, pose_prior_dir, clip_joints, capsys, monkeypatch):
+    s1 = prior_data.load_test_pose(pose_prior_dir).T  # (3, 17)
+    np.save(tmp_path / "s1.npy", np.stack([s1, s1 * np.array([[1.0], [1.0], [-1.0]])]))
+    out = tmp_path / "flags.npy"
+    assert main(["prior", "check", str(tmp_path / "s1.npy"), "--skeleton", "akhter17",
+                 "--prior-dir", str(pose_prior_dir), "--out", str(out)]) == 0
+    flags = np.load(out)
+    assert flags.shape == (2, 16) and flags.dtype == bool and flags[0].all() and not flags[1].all()
+    monkeypatch.setenv(prior_data.ENV_VAR, str(pose_prior_dir))
+    np.save(tmp_path / "clip.npy", clip_joints["012314"])
+    capsys.readouterr()
+    assert main(["prior", "check", str(tmp_path / "clip.npy"), "--skeleton", "humanml22", "--out", str(out)]) == 0
+    flags = np.load(out)
+    assert flags.shape == (170, 13)
+    text = capsys.readouterr().out
+    assert "13: 151" in text and "88.8%" in text
+
+
+def test_check_rejects_bad_input(tmp_path, pose_prior_dir, capsys, monkeypatch):
+    np.save(tmp_path / "bad.npy", np.zeros((4, 22, 2)))
+    rc = main(["prior", "check", str(tmp_path / "bad.npy"), "--skeleton", "humanml22",
+               "--prior-dir", str(pose_prior_dir), "--out", str(tmp_path / "f.npy")])
+    assert rc == 2 and "expected (N, 22, 3)" in capsys.readouterr().err
+    monkeypatch.delenv(prior_data.ENV_VAR, raising=False)
+    np.save(tmp_path / "ok.npy", np.zeros((3, 17)))
+    rc = main(["prior", "check", str(tmp_path / "ok.npy"), "--skeleton", "akhter17", "--out", str(tmp_path / "f.npy")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "BMOCAP_POSE_PRIOR_DIR" in err and "--prior fallback" in err
+    assert not (tmp_path / "f.npy").exists()
