@@ -55,7 +55,9 @@ def _recover_fn(trajectory: Path | None):
     from bmocap_jax.training.trajectory import load_trajectory_model, recover_trajectory
 
     model = load_trajectory_model(trajectory)
-    return lambda feats: recover_trajectory(model, feats, replace=("root_rot_velocity", "root_linear_velocity"))
+    # The heading of a pelvis-centred motion comes from its body (hips and shoulders), so the
+    # encoded yaw rate is already exact; the model supplies the planar velocity.
+    return lambda feats: recover_trajectory(model, feats, replace=("root_linear_velocity",))
 
 
 def synthesize_dataset(

@@ -10,9 +10,10 @@ sharded, resumable driver around it):
    order-keeping subset), split in halves and paired in order (`interpolation.pair_by_halves`).
 4. IK -> SLERP -> FK over 65 frames (`interpolation.interpolate_pairs`): pelvis-centred motions
    whose root stays at the first pose.
-5. Encoding with the 263-dim codec, then trajectory recovery: the model predicts the root's yaw
-   rate and planar velocity from the body features; the root height is kept from the body (ric
-   heights are absolute, so a different root height would detach the pelvis from the hips).
+5. Encoding with the 263-dim codec, then trajectory recovery: the model predicts the root's
+   planar velocity from the body features (the driver keeps the encoded yaw rate, which the body's
+   own heading already fixes exactly for a pelvis-centred motion); the root height is always kept
+   from the body (ric heights are absolute, so another root height would detach the pelvis).
 6. The recovered features are decoded to global joints and encoded again, so that every group
    (local velocities, foot contacts, headings) is consistent with the new trajectory:
    65 frames give 64 feature rows, as HumanML3D's T frames give T-1 rows.
@@ -90,23 +91,42 @@ def pair_population(result: EvolutionResult, wanted: np.ndarray, key: jax.Array,
                        np.concatenate(groups) if groups else np.zeros(0, np.int64), start_row, end_row)
 
 
+def _bucket(p: int) -> int:
+    """Batch sizes are padded to powers of two (>= 64) so that few shapes are compiled."""
+    return max(64, 1 << max(0, (p - 1).bit_length()))
+
+
+def _pad_batch(x: np.ndarray) -> np.ndarray:
+    extra = _bucket(x.shape[0]) - x.shape[0]
+    return np.concatenate([x, np.repeat(x[:1], extra, axis=0)]) if extra else x
+
+
+@jax.jit
+def _restore_batch(joints, features):
+    return jax.vmap(codec.restore_dropped_frame)(joints, features)
+
+
 def encode_motions(motions: np.ndarray, mode: str) -> np.ndarray:
-    """(P, T, 22, 3) -> (P, T-1, 263) features, one compiled shape."""
-    lengths = np.full((motions.shape[0],), motions.shape[1], np.int32)
-    feats, _ = codec.encode_batch(motions, lengths, mode=mode)
-    return np.asarray(feats)
+    """(P, T, 22, 3) -> (P, T-1, 263) features (batch padded to a bucket: few compiles)."""
+    p = motions.shape[0]
+    padded = _pad_batch(motions)
+    lengths = np.full((padded.shape[0],), motions.shape[1], np.int32)
+    feats, _ = codec.encode_batch(padded, lengths, mode=mode)
+    return np.asarray(feats)[:p]
 
 
 def features_with_trajectory(features: np.ndarray, recover: RecoverFn | None, mode: str) -> np.ndarray:
-    """Replace the root's yaw rate and planar velocity by the model's, then re-encode the decoded
+    """Replace root features by the model's (`recover` decides which; the height is always kept),
+    then re-encode the decoded
     motion so every feature group agrees with the new trajectory. Without a model the root
     stays still (the ablation)."""
     if recover is None:
         return features
-    recovered = recover(features)
-    recovered[..., codec.LAYOUT.root_height] = features[..., codec.LAYOUT.root_height]
-    joints = np.asarray(codec.decode(recovered))  # (P, T-1, 22, 3)
-    full = np.asarray(jax.vmap(codec.restore_dropped_frame)(joints, recovered))  # (P, T, 22, 3)
+    p = features.shape[0]
+    recovered = _pad_batch(recover(features))
+    recovered[..., codec.LAYOUT.root_height] = _pad_batch(features)[..., codec.LAYOUT.root_height]
+    joints = codec.decode(recovered)  # (P, T-1, 22, 3)
+    full = np.asarray(_restore_batch(joints, recovered))[:p]  # (P, T, 22, 3)
     return encode_motions(full, mode)
 
 
@@ -136,7 +156,7 @@ def synthesize(
     paired = pair_population(result, wanted, rng.stream_key(key, "data"), ids)
     motions = np.asarray(interpolation.interpolate_pairs(paired.start, paired.end, params.frames, params.hierarchical))
     features = features_with_trajectory(encode_motions(motions, params.mode), recover, params.mode)
-    new_joints = np.asarray(codec.decode(features))
+    new_joints = np.asarray(codec.decode(_pad_batch(features)))[: features.shape[0]]
     return {
         "features": features,
         "new_joints": new_joints,
