@@ -32,6 +32,9 @@ class DemoContext:
     shared: Path | None = None  # the shared real samples, when present
     evaluator: Path | None = None  # a trained evaluator, once the evaluator stage has run
     synthetic: Path | None = None  # the synthetic dataset, once synthesis has run
+    trajectory: Path | None = None  # the trajectory model, once trained
+    prior: object = None  # the pose prior used
+    coverage_markdown: str = ""
     results: dict = dataclasses.field(default_factory=dict)
 
     def path(self, *parts: str) -> Path:
@@ -163,8 +166,119 @@ def stage_render(ctx: DemoContext) -> dict:
 
 def _sizes(ctx: DemoContext) -> dict:
     if ctx.quick:
-        return {"tokenizer_steps": 60, "evaluator": None}
-    return {"tokenizer_steps": 800, "evaluator": ("200", "600")}
+        return {"tokenizer_steps": 40, "evaluator": None, "trajectory_steps": 60, "multiplier": 1.0,
+                "generations": 4}
+    return {"tokenizer_steps": 1200, "evaluator": ("150", "500"), "trajectory_steps": 800, "multiplier": 2.0,
+            "generations": 11}
+
+
+def _prior(ctx: DemoContext):
+    from bmocap_jax.data import pose_prior
+
+    if ctx.shared is not None and (ctx.shared / "pose_prior" / "jointAngleModel_v2.mat").is_file():
+        return pose_prior.load_pose_prior(ctx.shared / "pose_prior")
+    try:
+        return pose_prior.load_pose_prior()  # $BMOCAP_POSE_PRIOR_DIR
+    except Exception:  # noqa: BLE001 - the demo says which prior it uses
+        print("   note: Akhter & Black prior files not found; using the built-in fallback cone prior")
+        return pose_prior.fallback_prior()
+
+
+def stage_prior(ctx: DemoContext) -> dict:
+    """The pose prior on real motion: the share of frames whose 13 limb bones are all valid."""
+    from bmocap_jax.synthesis import prior as prior_lib
+
+    prior = _prior(ctx)
+    ctx.prior = prior
+    out = {"prior": prior.name}
+    sources = []
+    if ctx.shared is not None:
+        for clip in layout.load_clips(ctx.shared / "humanml3d_samples", ["000000", "012314"], features=False,
+                                      joints=True).clips:
+            sources.append((f"real {clip.id}", clip.joints))
+    embedded = layout.load_split(ctx.data, "train", features=False, joints=True).clips
+    sources.append(("embedded train", np.concatenate([c.joints for c in embedded])))
+    for name, joints in sources:
+        flags = np.asarray(prior_lib.check_humanml22(prior, joints))
+        score = flags.sum(-1)
+        out[name] = {"frames": int(len(score)), "all_13_valid": float((score == 13).mean()),
+                     "per_bone_valid": np.round(flags.mean(0), 3).tolist()}
+    return out
+
+
+def stage_trajectory(ctx: DemoContext) -> dict:
+    """The root-trajectory model, trained on the dataset, vs the zero-velocity baseline."""
+    from bmocap_jax.configs import trajectory as trajectory_config
+    from bmocap_jax.training import trajectory as driver
+
+    steps = _sizes(ctx)["trajectory_steps"]
+    cfg = trajectory_config.get_config("cpu_small", [f"run.steps={steps}", f"run.checkpoint_every={steps}",
+                                                     f"run.seed={ctx.seed}"])
+    workdir = ctx.out / "trajectory"
+    driver.train(cfg, workdir, ctx.data, progress=True)
+    ctx.trajectory = workdir
+    result = driver.evaluate(driver.load_trajectory_model(workdir), ctx.data, "test")
+    io.write_text(ctx.path("trajectory_eval.md"), driver.markdown_table(result))
+    return {"workdir": str(workdir), "steps": steps, "clips": result["clips"],
+            "model": result["model"], "zero_velocity": result["zero_velocity"]}
+
+
+def stage_synthesis(ctx: DemoContext) -> dict:
+    """Evolution -> prior filter -> SLERP motions -> trajectory -> a synthetic dataset."""
+    import dataclasses as dc
+
+    from bmocap_jax.data import synthetic
+    from bmocap_jax.synthesis.pipeline import SynthesisParams
+
+    sizes = _sizes(ctx)
+    base = synthetic.SynthConfig()
+    cfg = dc.replace(base, seed=111, synthesis=SynthesisParams(multiplier=sizes["multiplier"]),
+                     evolution=dc.replace(base.evolution, generations=sizes["generations"]))
+    out = ctx.out / "synthetic"
+    summary = synthetic.synthesize_dataset(ctx.data, out, cfg, ctx.prior, getattr(ctx, "trajectory", None))
+    ctx.synthetic = out
+    keep = ("motions", "frames", "source_clips", "source_frames", "multiplier_achieved", "retention",
+            "growth_per_generation")
+    return {"dataset": str(out), "generations": sizes["generations"], **{k: summary[k] for k in keep}}
+
+
+def stage_coverage(ctx: DemoContext) -> dict:
+    """Per-bone direction coverage of the synthetic set against the real (embedded) one."""
+    from bmocap_jax.cli.coverage import load_joint_set
+    from bmocap_jax.synthesis import coverage as cov
+
+    real, _ = load_joint_set(ctx.data)
+    syn, _ = load_joint_set(ctx.synthetic)
+    spec = ctx.prior.frame_spec
+    real_h, syn_h = cov.bone_histograms(real, spec), cov.bone_histograms(syn, spec)
+    table = cov.coverage_table(real_h, syn_h)
+    io.write_text(ctx.path("coverage", "coverage.md"), cov.format_markdown(table))
+    io.write_text(ctx.path("coverage", "coverage.csv"), cov.format_csv(table))
+    figures = []
+    for bone in cov.DEFAULT_FIGURE_BONES:
+        fig = cov.density_figure(real_h, syn_h, bone)
+        path = ctx.path("coverage", bone.replace("->", "_to_") + ".png")
+        with io.atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=90)
+        figures.append(str(path))
+    m = table.mean
+    ctx.coverage_markdown = cov.format_markdown(table)
+    return {"mean_js": m["js"], "mean_tv": m["tv"], "mean_expansion": m["expansion"],
+            "bones_expanded": int((table.expansion > 0).sum()), "bones": len(table.bones),
+            "table": str(ctx.out / "coverage" / "coverage.md"), "figures": figures}
+
+
+def stage_render_synthetic(ctx: DemoContext) -> dict:
+    """A GIF of synthetic motions (what the tokenizer sees beyond the real data)."""
+    from bmocap_jax.viz.render import render_motions
+
+    ids = layout.read_split(ctx.synthetic, "all")
+    chosen = ids[:: max(1, len(ids) // 3)][:3]
+    motions = [layout.load_joints(ctx.synthetic, i) for i in chosen]
+    path = ctx.path("figures", "synthetic.gif")
+    render_motions(motions, path, titles=chosen, caption="synthetic motions (evolved poses, SLERP, recovered root)",
+                   stride=2 if ctx.quick else 1, dpi=60)
+    return {"gif": str(path), "clips": chosen}
 
 
 def stage_evaluator(ctx: DemoContext) -> dict:
@@ -199,7 +313,7 @@ def _train_tokenizer(ctx: DemoContext, name: str, synthetic: Path | None, ratio:
     out = {"workdir": str(workdir), "steps": steps, "ratio": ratio}
     for split in ("test", "ood"):
         result = driver.evaluate(tokenizer, ctx.data, split)
-        out[split] = {k: result[k] for k in ("mpjpe_mm", "utilization", "perplexity", "clips")}
+        out[split] = {k: result[k] for k in ("mpjpe_mm", "mpjpe_root_aligned_mm", "utilization", "perplexity", "clips")}
     evaluator = getattr(ctx, "evaluator", None)
     if evaluator is not None:
         fid = driver.reconstruction_fid(tokenizer, evaluator, ctx.data, "test", seed=ctx.seed, repeats=5)
@@ -214,27 +328,94 @@ def stage_tokenizer_real(ctx: DemoContext) -> dict:
     return _train_tokenizer(ctx, "real_only", None, "1:0")
 
 
+def stage_tokenizer_mixed(ctx: DemoContext) -> dict:
+    """The same tokenizer trained on real + synthetic windows (1:2, the paper's final ratio)."""
+    return _train_tokenizer(ctx, "real_plus_synthetic", ctx.synthetic, "1:2")
+
+
 STAGES: list[tuple[str, Callable[[DemoContext], dict]]] = [
     ("dataset", stage_dataset),
     ("codec", stage_codec),
     ("figures", stage_figures),
     ("render", stage_render),
+    ("prior", stage_prior),
+    ("trajectory", stage_trajectory),
+    ("synthesis", stage_synthesis),
+    ("coverage", stage_coverage),
+    ("render_synthetic", stage_render_synthetic),
     ("evaluator", stage_evaluator),
     ("tokenizer_real_only", stage_tokenizer_real),
+    ("tokenizer_real_plus_synthetic", stage_tokenizer_mixed),
 ]
 
 
+def _fmt(value, digits: int = 3) -> str:
+    if isinstance(value, float):
+        return f"{value:.{digits}g}" if abs(value) < 1e4 else f"{value:,.0f}"
+    return str(value)
+
+
+def _summary_tables(ctx: DemoContext) -> list[str]:
+    r = ctx.results
+    lines: list[str] = []
+    if "dataset" in r:
+        d = r["dataset"]
+        lines += ["## Dataset", "", f"{d.get('clips')} clips, {d.get('frames', '?')} frames, {d.get('families', '?')} "
+                  f"families; splits {d.get('splits')} ({d['dataset']})", ""]
+    if "codec" in r:
+        lines += ["## 263-dim codec on real HumanML3D clips", "", "| clip | decode error (m) | re-encode error |", "|---|---:|---:|"]
+        for k, v in r["codec"].items():
+            if k.startswith("real_"):
+                lines.append(f"| {k[5:]} | {v['decode_error_m']:.1e} | {v['reencode_error']:.1e} |")
+        lines += ["", f"corrected mode, FK of rot6d vs ric: {_fmt(r['codec'].get('corrected_mode_fk_vs_ric_m'))} m", ""]
+    if "prior" in r:
+        lines += [f"## Pose prior ({r['prior']['prior']}): frames with all 13 limb bones valid", "",
+                  "| frames of | count | 13/13 valid |", "|---|---:|---:|"]
+        for k, v in r["prior"].items():
+            if isinstance(v, dict):
+                lines.append(f"| {k} | {v['frames']} | {v['all_13_valid']:.1%} |")
+        lines.append("")
+    if "trajectory" in r:
+        t = r["trajectory"]
+        lines += [f"## Trajectory recovery (held-out clips, {t['clips']} clips)", "",
+                  "| | position error (m) | heading error (deg) | height error (m) |", "|---|---:|---:|---:|"]
+        for side in ("model", "zero_velocity"):
+            e = t[side]
+            lines.append(f"| {side} | {e['position_error_m']:.3f} | {e['heading_error_deg']:.2f} | {e['height_error_m']:.4f} |")
+        lines.append("")
+    if "synthesis" in r:
+        s = r["synthesis"]
+        lines += ["## Synthetic motion", "", f"{s['motions']} motions, {s['frames']} frames from {s['source_clips']} source "
+                  f"clips ({s['multiplier_achieved']:.2f}x their frames); {s['generations']} generations, prior retention "
+                  f"{s['retention']:.1%}, growth per generation {s['growth_per_generation']}", ""]
+    if ctx.coverage_markdown:
+        lines += ["## Per-bone coverage, synthetic vs real", "", ctx.coverage_markdown, ""]
+    toks = [(k, v) for k, v in r.items() if k.startswith("tokenizer_")]
+    if toks:
+        lines += ["## Tokenizers: real only vs real + synthetic", "",
+                  "MPJPE in mm over whole clips: global positions (the paper's definition; root drift over a clip "
+                  "counts) and root-aligned (the pose alone). Held-out families never appear in training.", "",
+                  "| tokenizer | ratio | MPJPE test | root-aligned test | MPJPE held-out | root-aligned held-out | "
+                  "utilisation test | perplexity test | FID test | R-precision top-1 test |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for name, v in toks:
+            te, ood = v["test"], v["ood"]
+            lines.append(f"| {name[10:]} | {v['ratio']} | {te['mpjpe_mm']:.1f} | {te['mpjpe_root_aligned_mm']:.1f} | "
+                         f"{ood['mpjpe_mm']:.1f} | {ood['mpjpe_root_aligned_mm']:.1f} | {te['utilization']:.1%} | "
+                         f"{te['perplexity']:.1f} | {_fmt(te.get('fid', '-'))} | {_fmt(te.get('r_precision_top1', '-'))} |")
+        lines.append("")
+    figs = sorted(str(p.relative_to(ctx.out)) for p in ctx.out.rglob("*") if p.suffix in (".png", ".gif"))
+    lines += ["## Figures", ""] + [f"- `{f}`" for f in figs] + [""]
+    return lines
+
+
 def write_summary(ctx: DemoContext, timings: dict) -> Path:
-    lines = ["# bmocap demo", "", f"Output folder: `{ctx.out}`  ", f"Mode: {'quick' if ctx.quick else 'full'}, seed {ctx.seed}", ""]
-    for name, result in ctx.results.items():
-        lines.append(f"## {name} ({timings[name]:.1f} s)")
-        lines.append("")
-        lines.append("```")
-        lines.append(json.dumps(result, indent=2, default=str))
-        lines.append("```")
-        lines.append("")
+    lines = ["# bmocap demo", "", f"Output folder: `{ctx.out}`  ", f"Mode: {'quick' if ctx.quick else 'full'}, seed {ctx.seed}, "
+             f"total {sum(timings.values()):.0f} s", ""]
+    lines += _summary_tables(ctx)
+    lines += ["## Stage times", "", "| stage | seconds |", "|---|---:|"] + [f"| {k} | {v:.1f} |" for k, v in timings.items()]
     path = ctx.out / "summary.md"
-    io.write_text(path, "\n".join(lines))
+    io.write_text(path, "\n".join(lines) + "\n")
     io.write_json(ctx.out / "summary.json", {"results": ctx.results, "seconds": timings})
     return path
 
@@ -251,6 +432,8 @@ def run_demo(out: Path, quick: bool, seed: int = 0, data: Path | None = None) ->
         timings[name] = time.perf_counter() - t0
         print(f"   {json.dumps(ctx.results[name], default=str)[:400]}")
     path = write_summary(ctx, timings)
+    print()
+    print(path.read_text())
     print(f"summary: {path}")
     return ctx
 

@@ -96,7 +96,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 def _markdown(result: dict) -> str:
     lines = ["| metric | value |", "|---|---:|"]
-    for key in ("clips", "frames", "mpjpe_mm", "utilization", "perplexity", "fid"):
+    for key in ("clips", "frames", "mpjpe_mm", "mpjpe_root_aligned_mm", "utilization", "perplexity", "fid",
+                "r_precision_top1", "r_precision_top1_real"):
         if key in result:
             value = result[key]
             lines.append(f"| {key} | {value:.4g} |" if isinstance(value, float) else f"| {key} | {value} |")
@@ -109,7 +110,9 @@ def run_eval(args: argparse.Namespace) -> int:
     tokenizer = driver.load_tokenizer(args.workdir)
     result = driver.evaluate(tokenizer, args.data, args.split)
     if args.evaluator is not None:
-        result.update(driver.reconstruction_fid(tokenizer, args.evaluator, args.data, args.split, seed=args.seed))
+        fid = driver.reconstruction_fid(tokenizer, args.evaluator, args.data, args.split, seed=args.seed)
+        result.update({k: v for k, v in fid.items() if k != "evaluation"})
+        result["fid_evaluation"] = fid["evaluation"]
     print(_markdown(result))
     if args.out is not None:
         io.write_json(args.out, result)

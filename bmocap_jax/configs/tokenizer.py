@@ -5,7 +5,8 @@ K = 2048, depth 3, dilation growth 3, downsampling 4; AdamW 2e-4 (betas 0.9/0.99
 decay), 1000 warm-up steps then x0.05 at step 200k (T2M-GPT's milestone; the paper states only
 the total); batch 256 windows of 64 frames; smooth-L1 + 0.5 x ric + 0.02 x commitment;
 500k iterations (the paper's ablation setting); real:synthetic 1:2 (the final model).
-`cpu_small`: the same recipe at widths and steps that train on a 2-core CPU in minutes.
+`cpu_small`: the same recipe at widths and steps that train on a 2-core CPU in minutes (width
+128, depth 2, K 512, batch 32, 2000 steps, dead-code threshold scaled to the batch).
 """
 
 from __future__ import annotations
@@ -92,6 +93,9 @@ PAPER = TokenizerConfig()
 
 CPU_SMALL = TokenizerConfig(
     model=ModelConfig(width=128, code_dim=128, num_codes=512, depth=2),
+    # T2M-GPT's dead-code threshold (1 hit per batch of 256 x 16 latents) scaled to this batch
+    # of 32 x 16: with 1.0 most codes would be reset at every step.
+    quantizer=QuantizerConfig(reset_threshold=0.125),
     optim=OptimConfig(lr=1e-3, warmup_steps=100, milestones=(1_600,), gamma=0.2),
     data=DataConfig(batch_size=32, ratio="1:0"),
     run=RunConfig(steps=2_000, log_every=50, checkpoint_every=500),

@@ -83,6 +83,7 @@ def run_sweep(
             result = driver.evaluate(tokenizer, real_root, split)
             io.write_json(mdir / f"eval_{split}.json", result)
             row[f"mpjpe_mm[{split}]"] = result["mpjpe_mm"]
+            row[f"mpjpe_root_aligned_mm[{split}]"] = result["mpjpe_root_aligned_mm"]
             row[f"utilization[{split}]"] = result["utilization"]
             row[f"perplexity[{split}]"] = result["perplexity"]
         rows.append(row)

@@ -285,7 +285,8 @@ def evaluate(
 
     MPJPE is the mean over every valid frame and joint (frames of all clips pooled, as the
     paper's per-sequence definition extended to a set), positions from the ric slice, no
-    alignment. Clips are cropped to a multiple of 4 frames and evaluated in padded batches with
+    alignment (global positions, so root drift integrated over a clip counts);
+    `mpjpe_root_aligned_mm` subtracts each frame's root joint first (the pose alone). Clips are cropped to a multiple of 4 frames and evaluated in padded batches with
     masks (equal to evaluating each clip alone).
     """
     from bmocap_jax.evaluation import metrics
@@ -300,6 +301,7 @@ def evaluate(
     feats = [c.features for c in clips]
     err_sum: dict[str, float] = {}
     err_count: dict[str, int] = {}
+    root_aligned_sum = 0.0
     all_codes, all_masks = [], []
     for padded, mask, idx in pipelines.iterate_padded(feats, batch_size, multiple=tokenizer.downsampling):
         recon, codes = tokenizer.reconstruct(padded, mask)
@@ -311,6 +313,7 @@ def evaluate(
                 continue
             n = int(mask[b].sum())
             clip_mpjpe = float(metrics.mpjpe(pred[b], true[b], mask[b]))
+            root_aligned_sum += float(metrics.mpjpe(pred[b], true[b], mask[b], align="root")) * n
             for key in ("all", groups.get(clips[i].id)):
                 if key is None:
                     continue
@@ -326,6 +329,7 @@ def evaluate(
     return {
         "mpjpe_mm": err_sum["all"] / err_count["all"],
         "mpjpe_mm_by_group": by_group,
+        "mpjpe_root_aligned_mm": root_aligned_sum / err_count["all"],
         "utilization": metrics.codebook_utilization(used, tokenizer.num_codes),
         "perplexity": metrics.perplexity(used, tokenizer.num_codes),
         "clips": len(clips),
