@@ -13,6 +13,9 @@ from pathlib import Path
 # Tests compile many small programs: XLA's cheap-compile mode roughly halves the suite's time.
 # Set before jax is imported; subprocesses and notebook kernels inherit it.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# A compilation cache shared by the test workers (pytest -n 2), subprocesses and notebook kernels
+# of one run: a program compiled by one is loaded by the others.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

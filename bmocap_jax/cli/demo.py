@@ -65,7 +65,7 @@ def stage_dataset(ctx: DemoContext) -> dict:
     if ctx.data is not None:
         result = layout.load_split(ctx.data, "all")
         return {"dataset": str(ctx.data), "clips": len(result.clips), "problems": len(result.problems)}
-    clips = 56 if ctx.quick else 280
+    clips = 42 if ctx.quick else 280
     root = ctx.out / "toy_data"
     summary = toy.write_toy_dataset(root, clips=clips, seed=ctx.seed, progress=True)
     ctx.data = root
@@ -166,8 +166,8 @@ def stage_render(ctx: DemoContext) -> dict:
 
 def _sizes(ctx: DemoContext) -> dict:
     if ctx.quick:
-        return {"tokenizer_steps": 40, "evaluator": None, "trajectory_steps": 60, "multiplier": 1.0,
-                "generations": 4}
+        return {"tokenizer_steps": 20, "evaluator": None, "trajectory_steps": 20, "multiplier": 0.5,
+                "generations": 3}
     return {"tokenizer_steps": 1200, "evaluator": ("150", "500"), "trajectory_steps": 800, "multiplier": 2.0,
             "generations": 11}
 

@@ -35,8 +35,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _enable_compilation_cache() -> None:
+    """Reuse compiled XLA programs across runs (~/.cache/bmocap_jax/xla; BMOCAP_NO_COMPILE_CACHE=1
+    turns it off, JAX_COMPILATION_CACHE_DIR picks another folder). Programs are keyed by their
+    exact computation, so a changed model never loads a stale one."""
+    if os.environ.get("BMOCAP_NO_COMPILE_CACHE") or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    import jax
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    jax.config.update("jax_compilation_cache_dir", os.path.join(base, "bmocap_jax", "xla"))
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    _enable_compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
