@@ -83,7 +83,7 @@ def run_coverage(args: argparse.Namespace) -> int:
     io.write_text(args.out / "coverage.md", md)
     io.write_text(args.out / "coverage.csv", cov.format_csv(table))
     for bone in chosen:
-        fig = cov.density_figure(real_hist, syn_hist, bone)
+        fig = cov.density_figure(real_hist, syn_hist, bone, labels=(f"Real: {args.real.name}", f"Synthetic: {args.synthetic.name}"))
         buf = _io.BytesIO()
         fig.savefig(buf, format="png", dpi=120)
         io.write_bytes(args.out / _png_name(bone), buf.getvalue())

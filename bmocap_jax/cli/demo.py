@@ -256,7 +256,7 @@ def stage_coverage(ctx: DemoContext) -> dict:
     io.write_text(ctx.path("coverage", "coverage.csv"), cov.format_csv(table))
     figures = []
     for bone in cov.DEFAULT_FIGURE_BONES:
-        fig = cov.density_figure(real_h, syn_h, bone)
+        fig = cov.density_figure(real_h, syn_h, bone, labels=("Real (embedded dataset)", "Synthetic"))
         path = ctx.path("coverage", bone.replace("->", "_to_") + ".png")
         with io.atomic_path(path) as tmp:
             fig.savefig(tmp, format="png", dpi=90)
