@@ -65,7 +65,7 @@ def stage_dataset(ctx: DemoContext) -> dict:
     if ctx.data is not None:
         result = layout.load_split(ctx.data, "all")
         return {"dataset": str(ctx.data), "clips": len(result.clips), "problems": len(result.problems)}
-    clips = 42 if ctx.quick else 280
+    clips = _sizes(ctx)["clips"]
     root = ctx.out / "toy_data"
     summary = toy.write_toy_dataset(root, clips=clips, seed=ctx.seed, progress=True)
     ctx.data = root
@@ -166,10 +166,15 @@ def stage_render(ctx: DemoContext) -> dict:
 
 def _sizes(ctx: DemoContext) -> dict:
     if ctx.quick:
+        # small models: the quick run shows every stage working, not what they reach
         return {"tokenizer_steps": 20, "evaluator": None, "trajectory_steps": 20, "multiplier": 0.5,
-                "generations": 3}
+                "generations": 3, "clips": 28,
+                "tokenizer_overrides": ["model.width=32", "model.code_dim=32", "model.num_codes=128",
+                                        "model.depth=1", "data.batch_size=8"],
+                "trajectory_overrides": ["model.width=32", "model.depth=1", "model.mlp_dim=64",
+                                         "model.head_hidden=32", "data.batch_size=8"]}
     return {"tokenizer_steps": 1200, "evaluator": ("150", "500"), "trajectory_steps": 800, "multiplier": 2.0,
-            "generations": 11}
+            "generations": 11, "clips": 280, "tokenizer_overrides": [], "trajectory_overrides": []}
 
 
 def _prior(ctx: DemoContext):
@@ -211,9 +216,10 @@ def stage_trajectory(ctx: DemoContext) -> dict:
     from bmocap_jax.configs import trajectory as trajectory_config
     from bmocap_jax.training import trajectory as driver
 
-    steps = _sizes(ctx)["trajectory_steps"]
+    sizes = _sizes(ctx)
+    steps = sizes["trajectory_steps"]
     cfg = trajectory_config.get_config("cpu_small", [f"run.steps={steps}", f"run.checkpoint_every={steps}",
-                                                     f"run.seed={ctx.seed}"])
+                                                     f"run.seed={ctx.seed}", *sizes["trajectory_overrides"]])
     workdir = ctx.out / "trajectory"
     driver.train(cfg, workdir, ctx.data, progress=True)
     ctx.trajectory = workdir
@@ -303,10 +309,12 @@ def _train_tokenizer(ctx: DemoContext, name: str, synthetic: Path | None, ratio:
     from bmocap_jax.configs import tokenizer as tokenizer_config
     from bmocap_jax.training import tokenizer as driver
 
-    steps = _sizes(ctx)["tokenizer_steps"]
+    sizes = _sizes(ctx)
+    steps = sizes["tokenizer_steps"]
     cfg = tokenizer_config.get_config("cpu_small", [f"run.steps={steps}", f"data.ratio={ratio}", f"run.seed={ctx.seed}",
                                                     f"run.checkpoint_every={steps}", "run.log_every=20",
-                                                    f"optim.milestones=[{int(steps * 0.8)}]"])
+                                                    f"optim.milestones=[{int(steps * 0.8)}]",
+                                                    *sizes["tokenizer_overrides"]])
     workdir = ctx.out / "tokenizers" / name
     driver.train(cfg, workdir, ctx.data, synthetic, progress=True)
     tokenizer = driver.load_tokenizer(workdir)

@@ -140,8 +140,7 @@ def _rest(k: int):
     return jnp.asarray(_unit(_REST[k]) * L[k])
 
 
-@jax.jit
-def build_poses(c: dict[str, jax.Array]) -> jax.Array:
+def _build_poses(c: dict[str, jax.Array]) -> jax.Array:
     """Controls (arrays with a leading time axis T) -> joints (T, 22, 3)."""
     t_shape = c["yaw"].shape
     heading = _about(_Y, c["yaw"])
@@ -200,6 +199,14 @@ def build_poses(c: dict[str, jax.Array]) -> jax.Array:
         toe_dir = rot.qrot(rot.qmul(foot_heading, _about(_X, c["foot_pitch"][:, side])), jnp.broadcast_to(_Z, t_shape + (3,)))
         joints[foot] = joints[ankle] + L[foot] * toe_dir
     return jnp.stack(joints, axis=-2)
+
+
+# Generating data runs this program far more than it compiles it, so it is always compiled with
+# XLA's default optimisation, even in a process that asks for cheap compiles
+# (JAX_DISABLE_MOST_OPTIMIZATIONS, as the tests do): unoptimised, it runs 30 times slower.
+_DEFAULT_OPTIMISATION = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
+build_poses = jax.jit(_build_poses, compiler_options=_DEFAULT_OPTIMISATION)
+build_poses.__doc__ = _build_poses.__doc__
 
 
 # --------------------------------------------------------------------------------------------
