@@ -42,9 +42,9 @@ def test_every_member_config_is_valid(path):
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.name for p in EXPERIMENTS])
 def test_first_member_runs_at_tiny_size(path, toy_root, tmp_path):
     # the embedded data stands in for both sources (any HumanML3D-layout folder works as synthetic)
-    rows = sweep.run_sweep(path, tmp_path / "run", toy_root, toy_root, eval_splits=["test"],
+    rows = sweep.run_sweep(path, tmp_path / "run", toy_root, toy_root, eval_splits=["val"],
                            extra_overrides=TINY, only=[0], progress=False)
-    assert len(rows) == 1 and rows[0]["mpjpe_mm[test]"] > 0
+    assert len(rows) == 1 and rows[0]["mpjpe_mm[val]"] > 0
 
 
 def test_a_bad_override_names_the_field():

@@ -133,6 +133,14 @@ def diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
     return out
 
 
+def check_same_model(saved: Mapping, config, where: str, sections: Sequence[str] = ("model",)) -> None:
+    """Raise if the config sections that define a model differ between a saved run and `config`."""
+    now = to_dict(config)
+    problems = [d for s in sections for d in diff({s: saved.get(s, {})}, {s: now[s]})]
+    if problems:
+        raise ConfigError(f"{where}: the saved model config differs from the requested one: " + "; ".join(problems))
+
+
 def load_config(name_or_path: str, presets: Mapping[str, Any]):
     """A preset by name, or `get_config()` of a Python file (an experiment)."""
     if name_or_path in presets:

@@ -87,3 +87,11 @@ def read_jsonl(path: str | Path) -> list[dict]:
     if not path.is_file():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def truncate_jsonl(path: str | Path, step: int) -> None:
+    """Drop log lines past `step` (written after the checkpoint a run resumes from)."""
+    path = Path(path)
+    if path.exists():
+        records = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
+        io.write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))

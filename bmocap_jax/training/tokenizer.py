@@ -10,7 +10,6 @@ codebook is not re-initialised), else from scratch.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from functools import partial
 from pathlib import Path
@@ -29,13 +28,12 @@ from bmocap_jax.features.normalization import Normalizer
 from bmocap_jax.tokenizer import steps
 from bmocap_jax.tokenizer.model import VQVAE
 from bmocap_jax.training import checkpointing, sharding
-from bmocap_jax.training.logging import JsonlLogger, read_jsonl, write_run_metadata
+from bmocap_jax.training.logging import JsonlLogger, truncate_jsonl, write_run_metadata
 from bmocap_jax.training.state import TrainState
 
 CHECKPOINTS = "checkpoints"
 LOG = "log.jsonl"
 # Config sections that define the model: a resumed or evaluated run must match them.
-MODEL_SECTIONS = ("model",)
 
 
 @dataclasses.dataclass
@@ -85,12 +83,6 @@ def _batch_iterator(data: TrainingData, cfg: TokenizerConfig):
 def _checkpoint_tree(state: TrainState, normalizer: Normalizer) -> dict:
     return {"train_state": state, "normalizer": normalizer}
 
-
-def _check_same_model(saved: dict, cfg: TokenizerConfig, where: str) -> None:
-    now = config_base.to_dict(cfg)
-    problems = [d for s in MODEL_SECTIONS for d in config_base.diff({s: saved.get(s, {})}, {s: now[s]})]
-    if problems:
-        raise ConfigError(f"{where}: the saved model config differs from the requested one: " + "; ".join(problems))
 
 
 class Tokenizer:
@@ -157,7 +149,7 @@ def _init_from(path: Path, state: TrainState, cfg: TokenizerConfig) -> tuple[Tra
 
     if t2mgpt.is_converted_folder(path) or path.is_file():
         vq = t2mgpt.load_vqvae(path)
-        _check_same_model({"model": dataclasses.asdict(vq.config)}, cfg, str(path))
+        config_base.check_same_model({"model": dataclasses.asdict(vq.config)}, cfg, str(path))
         if vq.normalizer is None and cfg.data.normalization != "evaluator":
             import warnings
 
@@ -167,7 +159,7 @@ def _init_from(path: Path, state: TrainState, cfg: TokenizerConfig) -> tuple[Tra
         collections = {"codebook": vq.variables["codebook"]}
         return state.replace(params=vq.variables["params"], collections=collections), vq.normalizer
     other = load_tokenizer(path)
-    _check_same_model(config_base.to_dict(other.config), cfg, str(path))
+    config_base.check_same_model(config_base.to_dict(other.config), cfg, str(path))
     params = other.variables["params"]
     collections = {"codebook": other.variables["codebook"]}
     return state.replace(params=params, collections=collections), other.normalizer
@@ -206,7 +198,7 @@ def train(
     data_state = None
     if start is not None:
         saved = ckpt.read_config(start)
-        _check_same_model(saved, cfg, str(workdir))
+        config_base.check_same_model(saved, cfg, str(workdir))
         tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)
         state, normalizer = tree["train_state"], tree["normalizer"]  # the run's own statistics
         resumed_from = f"{workdir} step {start}"
@@ -229,7 +221,7 @@ def train(
     write_run_metadata(workdir, {"tokenizer": config_base.to_dict(cfg), "real": str(real_root),
                                  "synthetic": None if synthetic_root is None else str(synthetic_root),
                                  "init_from": None if init_from is None else str(init_from)}, cfg.run.seed)
-    _truncate_log(workdir / LOG, start)
+    truncate_jsonl(workdir / LOG, start)
 
     step_fn = jax.jit(
         partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=cfg.run.seed, schedule=schedule),
@@ -258,15 +250,6 @@ def train(
                 ckpt.save(done, _checkpoint_tree(state, normalizer), iterator.get_state(), config_dict)
     ckpt.close()
     return {"workdir": str(workdir), "steps": end, "resumed_from": resumed_from, "last": last, "data": data.report}
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    """Drop log lines past `step` (written after the checkpoint a run resumes from)."""
-    records = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
-    from bmocap_jax.data import io
-
-    if path.exists():
-        io.write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
 
 
 # --------------------------------------------------------------------------------------------

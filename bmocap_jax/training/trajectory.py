@@ -44,7 +44,6 @@ from bmocap_jax.configs.trajectory import (
     config_from_dict,
 )
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.data import io
 from bmocap_jax.data.sources import FeatureClips, bucket_length, pad_clips
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features import humanml3d as codec
@@ -52,13 +51,12 @@ from bmocap_jax.features.humanml3d import FEATURE_DIM, LAYOUT
 from bmocap_jax.features.normalization import Normalizer, group_averaged_stats
 from bmocap_jax.synthesis import trajectory as traj
 from bmocap_jax.training import checkpointing, sharding
-from bmocap_jax.training.logging import JsonlLogger, read_jsonl, write_run_metadata
+from bmocap_jax.training.logging import JsonlLogger, truncate_jsonl, write_run_metadata
 from bmocap_jax.training.state import TrainState
 
 Array = jax.Array
 CHECKPOINTS = "checkpoints"
 LOG = "log.jsonl"
-MODEL_SECTIONS = ("model",)  # config sections that define the model (checked on resume)
 
 
 # --------------------------------------------------------------------------------------------
@@ -214,12 +212,6 @@ def _abstract_tree(cfg: TrajectoryConfig, mesh) -> dict:
     return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
 
 
-def _check_same_model(saved: dict, cfg: TrajectoryConfig, where: str) -> None:
-    now = config_base.to_dict(cfg)
-    problems = [d for s in MODEL_SECTIONS for d in config_base.diff({s: saved.get(s, {})}, {s: now[s]})]
-    if problems:
-        raise ConfigError(f"{where}: the saved model config differs from the requested one: " + "; ".join(problems))
-
 
 class TrajectoryModel:
     """A trained trajectory model: module, params, normaliser and config, with batched, bucketed
@@ -329,12 +321,6 @@ def recover_trajectory(
 # Training
 
 
-def _truncate_log(path: Path, step: int) -> None:
-    """Drop log lines past `step` (written after the checkpoint a run resumes from)."""
-    if path.exists():
-        records = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
-        io.write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
-
 
 def _step_key(cfg: TrajectoryConfig) -> dict:
     """The config fields the compiled step depends on."""
@@ -389,7 +375,7 @@ def train(
     iterator = iter(window_batches(data.clips, cfg).to_iter_dataset())
     start = ckpt.latest_step()
     if start is not None:
-        _check_same_model(ckpt.read_config(start), cfg, str(workdir))
+        config_base.check_same_model(ckpt.read_config(start), cfg, str(workdir))
         tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)
         state, normalizer = tree["train_state"], tree["normalizer"]
         if normalizer.fingerprint() != data.normalizer.fingerprint():
@@ -403,7 +389,7 @@ def train(
     normalizer = jax.device_put(normalizer, repl)
     config_dict = config_base.to_dict(cfg)
     write_run_metadata(workdir, {"trajectory": config_dict, "data": str(data_root)}, cfg.run.seed)
-    _truncate_log(workdir / LOG, start)
+    truncate_jsonl(workdir / LOG, start)
 
     step_fn = _jitted_step(json.dumps(_step_key(cfg), sort_keys=True), n_dev)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
