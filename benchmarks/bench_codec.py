@@ -5,7 +5,7 @@
 Prints one Markdown table with clips/s and frames/s side by side and the ratios. The numpy
 version is the independent reference written for the tests (tests/reference/humanml3d_numpy.py);
 the official HumanML3D code measured 56.5 clips/s (process_file) and 548k frames/s
-(recover_from_ric, one clip per call) on this kind of machine (reference/speed_anchors.md).
+(recover_from_ric, one clip per call) on this kind of machine (2 CPU cores).
 Runtime: about a minute.
 """
 

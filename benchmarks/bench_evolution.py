@@ -4,9 +4,9 @@
 
 One generation (F 0.2, MRL 0.8, SDL 50, no global mutation, Th 13) on a population of the
 shared HumanML3D frames (turned about Y to reach the size), timed after compilation; --full
-also times the whole 11-generation run. Anchor (speed_anchors.md): EvoSkeleton's
+also times the whole 11-generation run. Anchor, measured on a 2-core machine like this one: EvoSkeleton's
 one_iteration makes 926 candidates/s and keeps 627 survivors/s (67.75%) for population 2,000
-on the reference machine (0.86 s per generation); target >= 100x. EvoSkeleton itself is not
+there (0.86 s per generation); target >= 100x. EvoSkeleton itself is not
 runnable here (removed NumPy/SciPy APIs), so the anchor figure is the comparison.
 """
 

@@ -3,8 +3,8 @@
     python benchmarks/bench_prior.py [--poses 65536] [--numpy-poses 400]
 
 Both run in the same process on the same poses (the shared HumanML3D frames, turned about Y
-and perturbed), so the ratio is meaningful on a noisy machine. Anchor (speed_anchors.md): the
-public NumPy port (PosePriorPython) checks 795 poses/s on the 2-core reference machine;
+and perturbed), so the ratio is meaningful on a noisy machine. Anchor: the
+public NumPy port (PosePriorPython) checks 795 poses/s on a 2-core machine like this one;
 target >= 100x.
 """
 
@@ -23,7 +23,7 @@ from bmocap_jax.data.pose_prior import load_pose_prior
 from bmocap_jax.synthesis import prior as pr
 from tests.synthesis import numpy_prior
 
-ANCHOR = 795.0  # poses/s, PosePriorPython on the reference machine
+ANCHOR = 795.0  # poses/s, PosePriorPython on a 2-core machine like this one
 
 
 def main(argv=None) -> None:

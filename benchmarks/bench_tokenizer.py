@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-FLOPS_PER_STEP = 107e9  # measured for this configuration (reference/t2mgpt.md section h)
+FLOPS_PER_STEP = 107e9  # counted for this configuration (32 x 64 frames, paper widths)
 
 
 def _median_time(fn, iters: int, warmup: int = 2) -> float:

@@ -8,9 +8,9 @@ Two folder layouts are recognised (subset names are matched case-insensitively):
 Names may sit in further subfolders. Clip IDs are "subset/name" (name keeps its subfolders),
 `Clip.group` is the subset, and `PAPER_GROUPS` gives the paper's Daily / Sports / Dance groups
 (idea400, haa500, music; the other subsets only count toward Overall; inferred from the paper's
-identical numbers, see reference/humanml3d.md section 8c).
+identical numbers).
 
-Motion-X data is 30 fps and the released conversion is not resampled (reference 8a/8b). With
+Motion-X data is 30 fps and the released conversion is not resampled. With
 `fps=20` the loader resamples joints (new_joints, or decode(features) when there are none):
 bone directions by SLERP, root linearly, bone lengths kept, and re-encodes the features with
 the HumanML3D codec. `undo_double_translation=True` halves the root displacement, undoing the

@@ -1,5 +1,6 @@
 """grain pipelines: windows, mixing proportions, determinism and resumable iterator state."""
 
+import grain
 import numpy as np
 import pytest
 
@@ -65,6 +66,21 @@ def test_same_seed_same_batches_different_seed_differs():
     c = batches(pipelines.training_batches(clips, None, seed=8, **kw), 6)
     assert all((x["features"] == y["features"]).all() for x, y in zip(a, b))
     assert any((x["features"] != y["features"]).any() for x, y in zip(a, c))
+
+
+def test_batches_do_not_depend_on_read_order_or_worker_count():
+    clips, syn = make_clips(8, 0), make_clips(6, 1, seed=1)
+    ds = pipelines.training_batches(clips, syn, ratio=(1, 2), batch_size=4, window=8, seed=5, mean=np.zeros(5),
+                                    std=np.ones(5))
+    in_order = [b["features"] for b in batches(ds, 8)]
+    backwards = [ds[k]["features"] for k in reversed(range(8))][::-1]  # random access, any order
+    it = iter(ds.to_iter_dataset().mp_prefetch(grain.MultiprocessingOptions(num_workers=2, per_worker_buffer_size=1)))
+    two_workers = [np.array(next(it)["features"]) for _ in range(8)]  # copies: worker memory is released
+    it.close()
+    for a, b, c in zip(in_order, backwards, two_workers):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    assert len({a.tobytes() for a in in_order}) == 8
 
 
 def test_iterator_state_resumes_at_the_next_batch():
