@@ -57,19 +57,20 @@ def test_masked_padded_batch_equals_clips_alone():
     (_, _), upd = model.apply(variables, jnp.asarray(clips[1][None]), train=True, rngs={"quantizer": jax.random.key(1)},
                               mutable=["codebook"])
     variables = {**variables, **upd}
+    apply = jax.jit(model.apply, static_argnames=("method",))  # one program per shape, not op by op
     padded = np.zeros((3, 80, 263), np.float32)
     mask = np.zeros((3, 80), bool)
     for i, c in enumerate(clips):
         padded[i, : len(c)] = c
         mask[i, : len(c)] = True
-    recon, aux = model.apply(variables, jnp.asarray(padded), jnp.asarray(mask))
+    recon, aux = apply(variables, jnp.asarray(padded), jnp.asarray(mask))
     for i, c in enumerate(clips):
-        alone, aux_alone = model.apply(variables, jnp.asarray(c[None]))
+        alone, aux_alone = apply(variables, jnp.asarray(c[None]))
         np.testing.assert_allclose(recon[i, : len(c)], alone[0], atol=2e-5)
         np.testing.assert_array_equal(aux["codes"][i, : len(c) // 4], aux_alone["codes"][0])
-        codes = model.apply(variables, jnp.asarray(c[None]), method=VQVAE.encode)
+        codes = apply(variables, jnp.asarray(c[None]), method=VQVAE.encode)
         np.testing.assert_array_equal(codes, aux_alone["codes"])
-        decoded = model.apply(variables, codes, method=VQVAE.decode)
+        decoded = apply(variables, codes, method=VQVAE.decode)
         np.testing.assert_allclose(decoded, alone, atol=1e-5)
 
 
