@@ -10,8 +10,8 @@ codebook is not re-initialised), else from scratch.
 from __future__ import annotations
 
 import dataclasses
-import time
-from functools import partial
+import json
+from functools import lru_cache, partial
 from pathlib import Path
 
 import jax
@@ -27,13 +27,12 @@ from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.normalization import Normalizer
 from bmocap_jax.tokenizer import steps
 from bmocap_jax.tokenizer.model import VQVAE
-from bmocap_jax.training import checkpointing, sharding
-from bmocap_jax.training.logging import JsonlLogger, truncate_jsonl, write_run_metadata
+from bmocap_jax.training import checkpointing, loop, sharding
+from bmocap_jax.training.logging import truncate_jsonl, write_run_metadata
 from bmocap_jax.training.state import TrainState
 
 CHECKPOINTS = "checkpoints"
 LOG = "log.jsonl"
-# Config sections that define the model: a resumed or evaluated run must match them.
 
 
 @dataclasses.dataclass
@@ -165,6 +164,28 @@ def _init_from(path: Path, state: TrainState, cfg: TokenizerConfig) -> tuple[Tra
     return state.replace(params=params, collections=collections), other.normalizer
 
 
+def _step_key(cfg: TokenizerConfig) -> dict:
+    """The config fields the compiled step depends on."""
+    d = config_base.to_dict(cfg)
+    return {k: d[k] for k in ("model", "quantizer", "loss", "optim")} | {"seed": cfg.run.seed}
+
+
+@lru_cache(maxsize=4)
+def _jitted_step(key: str, n_dev: int):
+    """The jitted, sharded train step for a config (cached: training the same model again in one
+    process, as resuming, the demo and sweeps do, compiles once)."""
+    fields = json.loads(key)
+    seed = fields.pop("seed")
+    cfg = config_from_dict({**fields, "run": {"seed": seed}})
+    mesh = sharding.make_mesh(n_dev)
+    return jax.jit(
+        partial(steps.train_step, model=steps.build_model(cfg.model, cfg.quantizer), tx=steps.make_optimizer(cfg.optim),
+                loss=cfg.loss, seed=cfg.run.seed, schedule=steps.learning_rate_schedule(cfg.optim)),
+        in_shardings=(sharding.replicated(mesh), sharding.batch_sharded(mesh)), out_shardings=(sharding.replicated(mesh),) * 2,
+        donate_argnums=0,
+    )
+
+
 def train(
     cfg: TokenizerConfig,
     workdir: str | Path,
@@ -179,8 +200,6 @@ def train(
 
     `max_steps` stops early (the schedule still follows cfg.run.steps) - used to test resuming.
     """
-    from tqdm import tqdm
-
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     data = load_training_data(Path(real_root), None if synthetic_root is None else Path(synthetic_root), cfg)
@@ -190,8 +209,7 @@ def train(
         raise ConfigError(f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices")
     model = steps.build_model(cfg.model, cfg.quantizer)
     tx = steps.make_optimizer(cfg.optim)
-    schedule = steps.learning_rate_schedule(cfg.optim)
-    repl, batch_sh = sharding.replicated(mesh), sharding.batch_sharded(mesh)
+    repl = sharding.replicated(mesh)
 
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
     start = ckpt.latest_step()
@@ -223,31 +241,16 @@ def train(
                                  "init_from": None if init_from is None else str(init_from)}, cfg.run.seed)
     truncate_jsonl(workdir / LOG, start)
 
-    step_fn = jax.jit(
-        partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=cfg.run.seed, schedule=schedule),
-        in_shardings=(repl, batch_sh), out_shardings=(repl, repl), donate_argnums=0,
-    )
+    step_fn = _jitted_step(json.dumps(_step_key(cfg), sort_keys=True), n_dev)
     config_dict = config_base.to_dict(cfg)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
-    last: dict = {}
-    t0 = time.perf_counter()
-    with JsonlLogger(workdir / LOG) as log:
-        bar = tqdm(range(start, end), desc="tokenizer", disable=not progress, initial=start, total=end)
-        for step in bar:
-            batch = next(iterator)
-            batch = sharding.put_batch({"features": batch["features"], "source": batch["source"]}, mesh)
-            state, metrics = step_fn(state, batch)
-            if n_dev > 1:
-                jax.block_until_ready(metrics)  # multi-device CPU collectives must not pile up
-            done = step + 1
-            if done % cfg.run.log_every == 0 or done == end:
-                last = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                last["step"] = done
-                last["seconds"] = time.perf_counter() - t0
-                log.log(last)
-                bar.set_postfix(loss=f"{last['loss']:.4f}", ppl=f"{last['perplexity']:.0f}", dead=int(last["dead_codes_reset"]))
-            if done % cfg.run.checkpoint_every == 0 or done == end:
-                ckpt.save(done, _checkpoint_tree(state, normalizer), iterator.get_state(), config_dict)
+    state, last = loop.run_steps(
+        step_fn, state, iterator, mesh, start=start, end=end, batch_keys=("features", "source"),
+        log_path=workdir / LOG, log_every=cfg.run.log_every, checkpoint_every=cfg.run.checkpoint_every,
+        save=lambda done, st, data_state: ckpt.save(done, _checkpoint_tree(st, normalizer), data_state, config_dict),
+        postfix=lambda m: {"loss": f"{m['loss']:.4f}", "ppl": f"{m['perplexity']:.0f}", "dead": int(m["dead_codes_reset"])},
+        desc="tokenizer", progress=progress,
+    )
     ckpt.close()
     return {"workdir": str(workdir), "steps": end, "resumed_from": resumed_from, "last": last, "data": data.report}
 

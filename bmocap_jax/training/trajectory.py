@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from collections.abc import Sequence
 from functools import lru_cache, partial
 from pathlib import Path
@@ -50,8 +49,8 @@ from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.features.humanml3d import FEATURE_DIM, LAYOUT
 from bmocap_jax.features.normalization import Normalizer, group_averaged_stats
 from bmocap_jax.synthesis import trajectory as traj
-from bmocap_jax.training import checkpointing, sharding
-from bmocap_jax.training.logging import JsonlLogger, truncate_jsonl, write_run_metadata
+from bmocap_jax.training import checkpointing, loop, sharding
+from bmocap_jax.training.logging import truncate_jsonl, write_run_metadata
 from bmocap_jax.training.state import TrainState
 
 Array = jax.Array
@@ -357,8 +356,6 @@ def train(
 
     `max_steps` stops early (the schedule still follows cfg.run.steps) - used to test resuming.
     """
-    from tqdm import tqdm
-
     check_model_config(cfg.model)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -393,25 +390,13 @@ def train(
 
     step_fn = _jitted_step(json.dumps(_step_key(cfg), sort_keys=True), n_dev)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
-    last: dict = {}
-    t0 = time.perf_counter()
-    with JsonlLogger(workdir / LOG) as log:
-        bar = tqdm(range(start, end), desc="trajectory", disable=not progress, initial=start, total=end)
-        for step in bar:
-            batch = next(iterator)
-            batch = sharding.put_batch({"features": batch["features"], "mask": batch["mask"]}, mesh)
-            state, metrics = step_fn(state, batch, normalizer)
-            if n_dev > 1:
-                jax.block_until_ready(metrics)
-            done = step + 1
-            if done % cfg.run.log_every == 0 or done == end:
-                last = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                last["step"] = done
-                last["seconds"] = time.perf_counter() - t0
-                log.log(last)
-                bar.set_postfix(loss=f"{last['loss']:.4f}", traj=f"{last['trajectory_loss_m']:.3f}m")
-            if done % cfg.run.checkpoint_every == 0 or done == end:
-                ckpt.save(done, _checkpoint_tree(state, normalizer), iterator.get_state(), config_dict)
+    state, last = loop.run_steps(
+        step_fn, state, iterator, mesh, start=start, end=end, batch_keys=("features", "mask"),
+        log_path=workdir / LOG, log_every=cfg.run.log_every, checkpoint_every=cfg.run.checkpoint_every,
+        save=lambda done, st, data_state: ckpt.save(done, _checkpoint_tree(st, normalizer), data_state, config_dict),
+        postfix=lambda m: {"loss": f"{m['loss']:.4f}", "traj": f"{m['trajectory_loss_m']:.3f}m"},
+        desc="trajectory", progress=progress, step_args=(normalizer,),
+    )
     ckpt.close()
     return {"workdir": str(workdir), "steps": end, "resumed_from": resumed_from, "last": last, "data": data.report}
 
