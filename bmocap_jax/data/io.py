@@ -53,6 +53,31 @@ def save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
     write_bytes(path, buf.getvalue())
 
 
+
+def save_tensors(path: str | os.PathLike, tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
+    """A safetensors file of float32 arrays, written atomically."""
+    from safetensors.numpy import save_file
+
+    tensors = {k: np.ascontiguousarray(v, np.float32) for k, v in tensors.items()}
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
+
+
+def load_tensors(path: str | os.PathLike, needed_by: str) -> dict[str, np.ndarray]:
+    """The arrays of a safetensors file; a missing or unreadable file is a DataError naming it."""
+    from safetensors.numpy import load_file
+
+    from bmocap_jax.errors import DataError
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found ({needed_by})")
+    try:
+        return load_file(str(path))
+    except Exception as exc:  # noqa: BLE001
+        raise DataError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from exc
+
+
 def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()

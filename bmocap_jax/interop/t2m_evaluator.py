@@ -207,21 +207,11 @@ def unflatten(flat: Mapping[str, np.ndarray]) -> dict:
 
 
 def _save_tensors(path: Path, tensors: dict[str, np.ndarray]) -> None:
-    from safetensors.numpy import save_file
-
-    with io.atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata={"format": FORMAT})
+    io.save_tensors(path, tensors, {"format": FORMAT})
 
 
 def _load_tensors(path: Path) -> dict[str, np.ndarray]:
-    from safetensors.numpy import load_file
-
-    if not path.is_file():
-        raise DataError(f"{path}: file not found (an evaluator folder needs it)")
-    try:
-        return load_file(str(path))
-    except Exception as exc:  # noqa: BLE001
-        raise DataError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from exc
+    return io.load_tensors(path, "an evaluator folder needs it")
 
 
 @dataclasses.dataclass

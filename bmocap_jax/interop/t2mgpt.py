@@ -475,22 +475,11 @@ def load_transformer(path: str | Path, *, n_head: int | None = None) -> Pretrain
 
 
 def _save_tensors(path: Path, tensors: dict[str, np.ndarray], part: str) -> None:
-    from safetensors.numpy import save_file
-
-    tensors = {k: np.ascontiguousarray(v, np.float32) for k, v in tensors.items()}
-    with io.atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata={"format": FORMAT, "part": part})
+    io.save_tensors(path, tensors, {"format": FORMAT, "part": part})
 
 
 def _load_tensors(path: Path) -> dict[str, np.ndarray]:
-    from safetensors.numpy import load_file
-
-    if not path.is_file():
-        raise DataError(f"{path}: file not found (the folder's {MANIFEST} lists it)")
-    try:
-        return load_file(str(path))
-    except Exception as exc:  # noqa: BLE001
-        raise DataError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from exc
+    return io.load_tensors(path, f"the folder's {MANIFEST} lists it")
 
 
 def read_manifest(folder: str | Path) -> dict:
