@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -21,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._synth_common import best_time  # noqa: E402
 from bmocap_jax.data import toy  # noqa: E402
 from bmocap_jax.features import humanml3d as codec  # noqa: E402
 from bmocap_jax.skeleton import topology as topo  # noqa: E402
@@ -28,14 +28,6 @@ from tests.reference import humanml3d_numpy as reference  # noqa: E402
 
 OFFICIAL = {"encode": 56.5, "decode_frames": 548_000.0}
 
-
-def best_of(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:
@@ -54,17 +46,17 @@ def main() -> None:
     enc = jax.jit(lambda j, l: codec.encode_batch(j, l))
     feats, mask = enc(padded, lengths)
     jax.block_until_ready(feats)
-    t_enc = best_of(lambda: jax.block_until_ready(enc(padded, lengths)), args.repeats)
+    t_enc = best_time(lambda: jax.block_until_ready(enc(padded, lengths)), args.repeats)
     dec = jax.jit(lambda f, m: codec.decode(f, m))
     jax.block_until_ready(dec(feats, mask))
-    t_dec = best_of(lambda: jax.block_until_ready(dec(feats, mask)), args.repeats)
+    t_dec = best_time(lambda: jax.block_until_ready(dec(feats, mask)), args.repeats)
 
     target = topo.TARGET_BONE_LENGTHS.astype(np.float64)
     subset = clips[: max(8, args.clips // 8)]
     sub_frames = sum(len(c) for c in subset)
-    t_np_enc = best_of(lambda: [reference.encode(c, target) for c in subset], 2)
+    t_np_enc = best_time(lambda: [reference.encode(c, target) for c in subset], 2)
     np_feats = [reference.encode(c, target) for c in subset]
-    t_np_dec = best_of(lambda: [reference.decode(f) for f in np_feats], 2)
+    t_np_dec = best_time(lambda: [reference.decode(f) for f in np_feats], 2)
 
     rows = [
         ("encode, jax jit+vmap", args.clips / t_enc, frames / t_enc),
