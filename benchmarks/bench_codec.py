@@ -43,7 +43,7 @@ def main() -> None:
     lengths = np.array([min(len(c), n) for c in clips], np.int32)
     frames = int(lengths.sum())
 
-    enc = jax.jit(lambda j, l: codec.encode_batch(j, l))
+    enc = jax.jit(lambda j, lens: codec.encode_batch(j, lens))
     feats, mask = enc(padded, lengths)
     jax.block_until_ready(feats)
     t_enc = best_time(lambda: jax.block_until_ready(enc(padded, lengths)), args.repeats)
@@ -64,7 +64,10 @@ def main() -> None:
         ("decode, jax jit+vmap", args.clips / t_dec, frames / t_dec),
         ("decode, numpy per clip", len(subset) / t_np_dec, (sub_frames - len(subset)) / t_np_dec),
     ]
-    print(f"device: {jax.devices()[0].platform}, {args.clips} clips padded to {n} frames ({frames} valid)")
+    print(
+        f"device: {jax.devices()[0].platform}, {args.clips} clips padded to {n} frames "
+        f"({frames} valid)"
+    )
     print("| work | clips/s | frames/s |")
     print("|---|---:|---:|")
     for name, cps, fps in rows:
@@ -73,9 +76,15 @@ def main() -> None:
     print("| ratio | value |")
     print("|---|---:|")
     print(f"| encode: jax / numpy | {rows[0][1] / rows[1][1]:.1f}x |")
-    print(f"| encode: jax / official process_file (56.5 clips/s) | {rows[0][1] / OFFICIAL['encode']:.1f}x |")
+    print(
+        "| encode: jax / official process_file (56.5 clips/s) | "
+        f"{rows[0][1] / OFFICIAL['encode']:.1f}x |"
+    )
     print(f"| decode: jax / numpy | {rows[2][2] / rows[3][2]:.1f}x |")
-    print(f"| decode: jax / official recover_from_ric (548k frames/s) | {rows[2][2] / OFFICIAL['decode_frames']:.1f}x |")
+    print(
+        "| decode: jax / official recover_from_ric (548k frames/s) | "
+        f"{rows[2][2] / OFFICIAL['decode_frames']:.1f}x |"
+    )
 
 
 if __name__ == "__main__":

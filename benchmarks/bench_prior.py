@@ -19,7 +19,7 @@ import numpy as np
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 
 from benchmarks._synth_common import best_time, prior_dir, real_poses, table, yaw_copies
-from bmocap_jax.data.pose_prior import load_pose_prior
+from bmocap_jax.stages.pose_prior import load_pose_prior
 from bmocap_jax.synthesis import prior as pr
 from tests.synthesis import numpy_prior
 
@@ -43,16 +43,55 @@ def main(argv=None) -> None:
     t17, t22 = best_time(check17, repeats=5), best_time(check22, repeats=5)
     sub = np.swapaxes(p17[: args.numpy_poses], 1, 2).astype(np.float64)
     t_np = best_time(lambda: numpy_prior.is_valid_many(sub, ref), repeats=1)
-    same = np.array_equal(numpy_prior.is_valid_many(sub, ref), np.asarray(pr.check_akhter17(prior, p17[: args.numpy_poses])))
+    same = np.array_equal(
+        numpy_prior.is_valid_many(sub, ref),
+        np.asarray(pr.check_akhter17(prior, p17[: args.numpy_poses])),
+    )
 
     np_rate = args.numpy_poses / t_np
     rows = [
-        ("numpy per-pose port (tests/synthesis/numpy_prior.py)", args.numpy_poses, f"{t_np:.3f}", f"{np_rate:,.0f}", "1.0x", f"{np_rate / ANCHOR:.2f}x"),
-        ("jnp check_akhter17 (jit + vmap)", args.poses, f"{t17:.3f}", f"{args.poses / t17:,.0f}", f"{args.poses / t17 / np_rate:,.0f}x", f"{args.poses / t17 / ANCHOR:,.0f}x"),
-        ("jnp check_humanml22 (adapter, 13 bones)", args.poses, f"{t22:.3f}", f"{args.poses / t22:,.0f}", f"{args.poses / t22 / np_rate:,.0f}x", f"{args.poses / t22 / ANCHOR:,.0f}x"),
+        (
+            "numpy per-pose port (tests/synthesis/numpy_prior.py)",
+            args.numpy_poses,
+            f"{t_np:.3f}",
+            f"{np_rate:,.0f}",
+            "1.0x",
+            f"{np_rate / ANCHOR:.2f}x",
+        ),
+        (
+            "jnp check_akhter17 (jit + vmap)",
+            args.poses,
+            f"{t17:.3f}",
+            f"{args.poses / t17:,.0f}",
+            f"{args.poses / t17 / np_rate:,.0f}x",
+            f"{args.poses / t17 / ANCHOR:,.0f}x",
+        ),
+        (
+            "jnp check_humanml22 (adapter, 13 bones)",
+            args.poses,
+            f"{t22:.3f}",
+            f"{args.poses / t22:,.0f}",
+            f"{args.poses / t22 / np_rate:,.0f}x",
+            f"{args.poses / t22 / ANCHOR:,.0f}x",
+        ),
     ]
-    print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()}; flags equal to the numpy port: {same}")
-    print(table(rows, ("implementation", "poses", "seconds", "poses/s", "vs numpy (same run)", f"vs anchor {ANCHOR:.0f}/s")))
+    print(
+        f"device: {jax.devices()[0].device_kind} x{jax.device_count()}; "
+        f"flags equal to the numpy port: {same}"
+    )
+    print(
+        table(
+            rows,
+            (
+                "implementation",
+                "poses",
+                "seconds",
+                "poses/s",
+                "vs numpy (same run)",
+                f"vs anchor {ANCHOR:.0f}/s",
+            ),
+        )
+    )
 
 
 if __name__ == "__main__":

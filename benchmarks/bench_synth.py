@@ -22,7 +22,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._synth_common import prior_dir  # noqa: E402
-from bmocap_jax.data import pose_prior, synthetic, toy  # noqa: E402
+from bmocap_jax.data import toy  # noqa: E402
+from bmocap_jax.stages import pose_prior, synth  # noqa: E402
 from bmocap_jax.synthesis import pipeline  # noqa: E402
 
 HUMANML3D_FRAMES = 4_117_224
@@ -32,28 +33,43 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clips", type=int, default=56)
     parser.add_argument("--multiplier", type=float, default=4.0)
-    parser.add_argument("--trajectory", type=Path, default=None, help="a trained trajectory model (optional)")
+    parser.add_argument(
+        "--trajectory", type=Path, default=None, help="a trained trajectory model (optional)"
+    )
     args = parser.parse_args()
     prior = pose_prior.load_pose_prior(prior_dir())
-    cfg = dataclasses.replace(synthetic.SynthConfig(), synthesis=pipeline.SynthesisParams(multiplier=args.multiplier))
+    cfg = dataclasses.replace(
+        synth.SynthConfig(), synthesis=pipeline.SynthesisParams(multiplier=args.multiplier)
+    )
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         toy.write_toy_dataset(tmp / "toy", clips=args.clips, seed=0, holdout=(), progress=False)
         rows = []
         for name in ("cold", "warm"):
             t0 = time.perf_counter()
-            summary = synthetic.synthesize_dataset(tmp / "toy", tmp / name, cfg, prior, args.trajectory, progress=False)
+            summary = synth.synthesize_dataset(
+                tmp / "toy", tmp / name, cfg, prior, args.trajectory, progress=False
+            )
             seconds = time.perf_counter() - t0
             rows.append((name, summary, seconds))
-    print(f"{args.clips} source clips, multiplier {args.multiplier:g}, trajectory "
-          f"{'model' if args.trajectory else 'none (still root)'}; Akhter & Black prior, paper evolution settings")
-    print("| run | source frames | synthetic frames | motions | retention | seconds | frames/s | projected 64x HumanML3D |")
+    print(
+        f"{args.clips} source clips, multiplier {args.multiplier:g}, trajectory "
+        f"{'model' if args.trajectory else 'none (still root)'}; "
+        "Akhter & Black prior, paper evolution settings"
+    )
+    print(
+        "| run | source frames | synthetic frames | motions | retention | seconds | frames/s | "
+        "projected 64x HumanML3D |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for name, s, sec in rows:
         fps = s["frames"] / sec
         hours = 64 * HUMANML3D_FRAMES / fps / 3600
-        print(f"| {name} | {s['source_frames']:,} | {s['frames']:,} | {s['motions']:,} | {s['retention']:.1%} | "
-              f"{sec:.1f} | {fps:,.0f} | {hours:.1f} h |")
+        print(
+            f"| {name} | {s['source_frames']:,} | {s['frames']:,} | {s['motions']:,} | "
+            f"{s['retention']:.1%} | "
+            f"{sec:.1f} | {fps:,.0f} | {hours:.1f} h |"
+        )
 
 
 if __name__ == "__main__":

@@ -50,7 +50,9 @@ def worker_jax(args) -> dict:
     model = steps.build_model(cfg.model, cfg.quantizer)
     tx = steps.make_optimizer(cfg.optim)
     state = steps.init_state(model, tx, 0, args.window)
-    step = jax.jit(partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=0), donate_argnums=0)
+    step = jax.jit(
+        partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=0), donate_argnums=0
+    )
     batch = {"features": jax.random.normal(jax.random.key(1), (args.batch, args.window, 263)),
              "source": jnp.zeros((args.batch,), jnp.int32)}
     holder = {"state": state}
@@ -62,7 +64,9 @@ def worker_jax(args) -> dict:
     t_step = _median_time(run_step, args.iters)
     variables = holder["state"].variables()
     x = jax.random.normal(jax.random.key(2), (32, 196, 263))
-    t_enc = _median_time(lambda: jax.block_until_ready(steps.encode(variables, x, None, model)), args.iters)
+    t_enc = _median_time(
+        lambda: jax.block_until_ready(steps.encode(variables, x, None, model)), args.iters
+    )
     return {"step_s": t_step, "encode_frames_s": 32 * 196 / t_enc, "devices": str(jax.devices()[0]),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
@@ -83,8 +87,12 @@ def worker_torch(args) -> dict:
     xe = torch.randn(32, 196, 263)
     with torch.no_grad():
         t_enc = _median_time(lambda: model.encode(xe), args.iters)
-    return {"step_s": t_step, "encode_frames_s": 32 * 196 / t_enc, "threads": torch.get_num_threads(),
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {
+        "step_s": t_step,
+        "encode_frames_s": 32 * 196 / t_enc,
+        "threads": torch.get_num_threads(),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 def main() -> None:
@@ -100,19 +108,43 @@ def main() -> None:
         return
     results = {}
     for name in ("jax", "torch"):
-        cmd = [sys.executable, __file__, "--worker", name, "--iters", str(args.iters), "--batch", str(args.batch),
-               "--window", str(args.window), "--codes", str(args.codes)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--worker",
+            name,
+            "--iters",
+            str(args.iters),
+            "--batch",
+            str(args.batch),
+            "--window",
+            str(args.window),
+            "--codes",
+            str(args.codes),
+        ]
         out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=True)
         results[name] = json.loads(out.stdout.strip().splitlines()[-1])
     j, t = results["jax"], results["torch"]
-    print(f"batch {args.batch} x {args.window} frames, K = {args.codes}, width 512; torch threads {t['threads']}")
+    print(
+        f"batch {args.batch} x {args.window} frames, K = {args.codes}, width 512; "
+        f"torch threads {t['threads']}"
+    )
     print("| figure | JAX (bmocap_jax) | PyTorch (same model) | ratio |")
     print("|---|---:|---:|---:|")
-    print(f"| train step, median (s) | {j['step_s']:.3f} | {t['step_s']:.3f} | {t['step_s'] / j['step_s']:.2f}x faster |")
+    print(
+        f"| train step, median (s) | {j['step_s']:.3f} | {t['step_s']:.3f} | "
+        f"{t['step_s'] / j['step_s']:.2f}x faster |"
+    )
     flops = FLOPS_PER_STEP * (args.batch / 32) * (args.window / 64)
-    print(f"| achieved GFLOP/s | {flops / j['step_s'] / 1e9:.0f} | {flops / t['step_s'] / 1e9:.0f} | |")
-    print(f"| tokenization (frames/s, 32 x 196) | {j['encode_frames_s']:,.0f} | {t['encode_frames_s']:,.0f} | "
-          f"{j['encode_frames_s'] / t['encode_frames_s']:.2f}x |")
+    print(
+        f"| achieved GFLOP/s | {flops / j['step_s'] / 1e9:.0f} | "
+        f"{flops / t['step_s'] / 1e9:.0f} | |"
+    )
+    print(
+        f"| tokenization (frames/s, 32 x 196) | {j['encode_frames_s']:,.0f} | "
+        f"{t['encode_frames_s']:,.0f} | "
+        f"{j['encode_frames_s'] / t['encode_frames_s']:.2f}x |"
+    )
     print(f"| peak memory (max RSS, MB) | {j['peak_rss_mb']:,.0f} | {t['peak_rss_mb']:,.0f} | |")
 
 

@@ -11,7 +11,17 @@ import zlib
 
 import jax
 
-STREAMS = ("params", "dropout", "quantizer", "corrupt", "sample", "evolution", "data", "eval", "init")
+STREAMS = (
+    "params",
+    "dropout",
+    "quantizer",
+    "corrupt",
+    "sample",
+    "evolution",
+    "data",
+    "eval",
+    "init",
+)
 
 
 def stream_id(name: str) -> int:
@@ -25,8 +35,16 @@ def root_key(seed: int) -> jax.Array:
 
 
 def stream_key(key_or_seed, name: str, *indices) -> jax.Array:
-    """fold_in(root, stream id of `name`), then fold_in each index in order (ints or arrays)."""
-    key = root_key(key_or_seed) if isinstance(key_or_seed, int) else key_or_seed
+    """fold_in(root, stream id of `name`), then fold_in each index in order (ints or arrays).
+
+    `name` must be one of STREAMS: a misspelt stream would silently give other randomness.
+    """
+    if name not in STREAMS:
+        raise ValueError(f"unknown PRNG stream {name!r}; streams are {', '.join(STREAMS)}")
+    is_key = isinstance(key_or_seed, jax.Array) and jax.dtypes.issubdtype(
+        key_or_seed.dtype, jax.dtypes.prng_key
+    )
+    key = key_or_seed if is_key else root_key(int(key_or_seed))
     key = jax.random.fold_in(key, stream_id(name))
     for index in indices:
         key = jax.random.fold_in(key, index)

@@ -1,7 +1,7 @@
 """Codebook-size ablation (the paper's appendix "Codebook Size Ablation", ratio 1:1).
 
-    bmocap sweep experiments/codebook_size.py --data HumanML3D --synthetic SYNTH --workdir runs/codebook \
-        --eval-split test --eval-split ood
+    bmocap sweep experiments/codebook_size.py --data HumanML3D --synthetic SYNTH \
+        --workdir runs/codebook --eval-split test --eval-split ood
 
 Paper scale (`paper` preset, 500k steps per member, K = 1024 ... 32768) needs a GPU: about a day
 per member on one. On the embedded data use `--set run.steps=2000 --set model.width=128 ...` or

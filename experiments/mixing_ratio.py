@@ -1,7 +1,7 @@
 """Real:synthetic mixing-ratio ablation (the paper's appendix "Mixing Ratio Ablation", K = 2048).
 
-    bmocap sweep experiments/mixing_ratio.py --data HumanML3D --synthetic SYNTH --workdir runs/ratio \
-        --eval-split test --eval-split ood
+    bmocap sweep experiments/mixing_ratio.py --data HumanML3D --synthetic SYNTH \
+        --workdir runs/ratio --eval-split test --eval-split ood
 
 Members 1:0 (real only), 1:1, 1:2 (the paper's final model), 1:4. Paper scale needs a GPU
 (500k steps each). Targets (paper): synthetic data lowers OOD MPJPE on Motion-X++ (1:2 best

@@ -17,4 +17,6 @@ def get_config():
 
 
 def sweep():
-    return [{"model.num_codes": k, "data.ratio": r} for k in (256, 1024) for r in ("1:0", "1:1", "1:2")]
+    return [
+        {"model.num_codes": k, "data.ratio": r} for k in (256, 1024) for r in ("1:0", "1:1", "1:2")
+    ]

@@ -15,7 +15,9 @@ from pathlib import Path
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # A compilation cache shared by the test workers (pytest -n 2), subprocesses and notebook kernels
 # of one run: a program compiled by one is loaded by the others.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache")
+)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -6,11 +6,19 @@ import pytest
 
 from bmocap_jax.data import toy
 from bmocap_jax.errors import ConfigError
-from bmocap_jax.training import sweep
+from bmocap_jax.stages import sweep
 
 EXPERIMENTS = sorted((Path(__file__).resolve().parents[1] / "experiments").glob("*.py"))
-TINY = ["model.width=16", "model.code_dim=8", "model.depth=1", "data.batch_size=4", "data.window=16",
-        "run.steps=2", "run.log_every=1", "run.checkpoint_every=2"]
+TINY = [
+    "model.width=16",
+    "model.code_dim=8",
+    "model.depth=1",
+    "data.batch_size=4",
+    "data.window=16",
+    "run.steps=2",
+    "run.log_every=1",
+    "run.checkpoint_every=2",
+]
 
 
 @pytest.fixture(scope="module")

@@ -11,9 +11,13 @@ from bmocap_jax.errors import DataError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    make = sub.add_parser("make-toy-data", help="write the embedded procedural dataset (HumanML3D layout)")
+    make = sub.add_parser(
+        "make-toy-data", help="write the embedded procedural dataset (HumanML3D layout)"
+    )
     make.add_argument("out", type=Path)
-    make.add_argument("--clips", type=int, default=280, help="number of clips (default 280, 20 per family)")
+    make.add_argument(
+        "--clips", type=int, default=280, help="number of clips (default 280, 20 per family)"
+    )
     make.add_argument("--seed", type=int, default=0)
     make.add_argument("--holdout", default=",".join(toy.DEFAULT_HOLDOUT),
                       help="comma-separated families kept out of train/val/test, in ood.txt "
@@ -24,7 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     check = sub.add_parser("data", help="dataset utilities")
     cmds = check.add_subparsers(dest="data_command", metavar="ACTION")
     cmds.required = True
-    c = cmds.add_parser("check", help="load a HumanML3D-layout folder and report missing or broken clips")
+    c = cmds.add_parser(
+        "check", help="load a HumanML3D-layout folder and report missing or broken clips"
+    )
     c.add_argument("root", type=Path)
     c.add_argument("--split", default="all")
     c.add_argument("--joints", action="store_true", help="also check new_joints files")
@@ -43,7 +49,9 @@ def run_make_toy(args: argparse.Namespace) -> int:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    result = layout.load_split(args.root, args.split, features=True, joints=args.joints, captions=args.texts)
+    result = layout.load_split(
+        args.root, args.split, features=True, joints=args.joints, captions=args.texts
+    )
     print(f"{args.root} [{args.split}]: {result.summary()}")
     for problem in result.problems[:20]:
         print(f"  {problem.id}: {problem.reason}")

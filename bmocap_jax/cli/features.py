@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bmocap_jax import fileio
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.data import io
 from bmocap_jax.errors import DataError
 from bmocap_jax.features import humanml3d as codec
 
@@ -20,8 +20,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     enc = cmds.add_parser("encode", help="JOINTS.npy (T,22,3) or (N,T,22,3) -> features (T-1,263)")
     enc.add_argument("joints", type=Path)
     enc.add_argument("out", type=Path)
-    enc.add_argument("--mode", choices=codec.MODES, default="reference",
-                     help="reference: as the released HumanML3D data (default); corrected: see README")
+    enc.add_argument(
+        "--mode",
+        choices=codec.MODES,
+        default="reference",
+        help="reference: as the released HumanML3D data (default); corrected: see README",
+    )
     enc.set_defaults(func=run_encode)
     dec = cmds.add_parser("decode", help="FEATS.npy (T,263) or (N,T,263) -> joints (T,22,3)")
     dec.add_argument("features", type=Path)
@@ -41,7 +45,7 @@ def run_encode(args: argparse.Namespace) -> int:
         lengths = np.full((joints.shape[0],), joints.shape[1], np.int32)
         feats, _ = codec.encode_batch(joints, lengths, mode=args.mode)
         feats = np.asarray(feats)
-    io.save_npy(args.out, feats)
+    fileio.save_npy(args.out, feats)
     print(f"wrote {args.out}: features {feats.shape} ({args.mode} mode)")
     return 0
 
@@ -54,6 +58,6 @@ def run_decode(args: argparse.Namespace) -> int:
         joints = np.asarray(codec.decode_rotations(feats, mode=args.mode))
     if not np.isfinite(joints).all():
         raise DataError(f"{args.features}: decoding produced non-finite joints")
-    io.save_npy(args.out, joints)
+    fileio.save_npy(args.out, joints)
     print(f"wrote {args.out}: joints {joints.shape}")
     return 0

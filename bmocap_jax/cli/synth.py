@@ -6,36 +6,55 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from bmocap_jax.cli.prior import add_prior_arguments, load_prior
+from bmocap_jax.cli.arguments import add_prior_arguments, prior_from_args
 from bmocap_jax.configs import base as config_base
-from bmocap_jax.data import synthetic
 from bmocap_jax.errors import ConfigError
+from bmocap_jax.stages import synth
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("synth", help="synthesise motion from a dataset's poses (HumanML3D layout out)")
-    p.add_argument("data", type=Path, help="source dataset (HumanML3D layout; its new_joints are used)")
+    p = sub.add_parser(
+        "synth", help="synthesise motion from a dataset's poses (HumanML3D layout out)"
+    )
+    p.add_argument(
+        "data", type=Path, help="source dataset (HumanML3D layout; its new_joints are used)"
+    )
     p.add_argument("out", type=Path, help="output folder (re-running resumes unfinished shards)")
-    p.add_argument("--multiplier", type=float, default=None, help="synthetic rows per real row (the paper: 64)")
+    p.add_argument(
+        "--multiplier", type=float, default=None, help="synthetic rows per real row (the paper: 64)"
+    )
     p.add_argument("--seed", type=int, default=None, help="seed (the paper: 111)")
-    p.add_argument("--trajectory", type=Path, default=None,
-                   help="a trained trajectory model (bmocap trajectory train); required unless --no-trajectory")
-    p.add_argument("--no-trajectory", action="store_true", help="keep the pelvis-centred still root (ablation)")
+    p.add_argument(
+        "--trajectory",
+        type=Path,
+        default=None,
+        help="a trained trajectory model (bmocap trajectory train); "
+        "required unless --no-trajectory",
+    )
+    p.add_argument(
+        "--no-trajectory", action="store_true", help="keep the pelvis-centred still root (ablation)"
+    )
     p.add_argument("--split", default=None, help="source split (default train)")
-    p.add_argument("--shard-clips", type=int, default=None, help="source clips per shard (default 32)")
+    p.add_argument(
+        "--shard-clips", type=int, default=None, help="source clips per shard (default 32)"
+    )
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="e.g. --set evolution.generations=5 --set synthesis.frames=65")
     add_prior_arguments(p)
     p.set_defaults(func=run)
 
 
-def resolve_config(args: argparse.Namespace) -> synthetic.SynthConfig:
+def resolve_config(args: argparse.Namespace) -> synth.SynthConfig:
     overrides = list(args.overrides)
-    for name, value in (("synthesis.multiplier", args.multiplier), ("seed", args.seed), ("split", args.split),
-                        ("shard_clips", args.shard_clips)):
+    for name, value in (
+        ("synthesis.multiplier", args.multiplier),
+        ("seed", args.seed),
+        ("split", args.split),
+        ("shard_clips", args.shard_clips),
+    ):
         if value is not None:
             overrides.append(f"{name}={value}")
-    cfg = config_base.apply_overrides(synthetic.SynthConfig(), overrides)
+    cfg = config_base.apply_overrides(synth.SynthConfig(), overrides)
     if cfg.seed != cfg.evolution.seed:
         cfg = dataclasses.replace(cfg, evolution=dataclasses.replace(cfg.evolution, seed=cfg.seed))
     return cfg
@@ -43,13 +62,23 @@ def resolve_config(args: argparse.Namespace) -> synthetic.SynthConfig:
 
 def run(args: argparse.Namespace) -> int:
     if args.trajectory is None and not args.no_trajectory:
-        raise ConfigError("give --trajectory WORKDIR (train one with 'bmocap trajectory train') or --no-trajectory")
+        raise ConfigError(
+            "give --trajectory WORKDIR (train one with 'bmocap trajectory train') "
+            "or --no-trajectory"
+        )
     cfg = resolve_config(args)
-    prior = load_prior(args)
-    summary = synthetic.synthesize_dataset(args.data, args.out, cfg, prior, args.trajectory)
+    prior = prior_from_args(args)
+    summary = synth.synthesize_dataset(args.data, args.out, cfg, prior, args.trajectory)
     if summary.get("complete"):
-        print(f"wrote {summary['motions']} motions ({summary['frames']} frames, {summary['multiplier_achieved']:.1f}x "
-              f"the {summary['source_frames']} source frames) to {args.out}; retention {summary['retention']:.2%}")
+        print(
+            f"wrote {summary['motions']} motions ({summary['frames']} frames, "
+            f"{summary['multiplier_achieved']:.1f}x "
+            f"the {summary['source_frames']} source frames) to {args.out}; "
+            f"retention {summary['retention']:.2%}"
+        )
     else:
-        print(f"{summary['complete_shards']}/{summary['shards']} shards complete in {args.out}; run again to continue")
+        print(
+            f"{summary['complete_shards']}/{summary['shards']} shards complete in {args.out}; "
+            "run again to continue"
+        )
     return 0

@@ -3,31 +3,37 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
+from bmocap_jax import fileio
 from bmocap_jax.configs import trajectory as trajectory_config
-from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.data import io
-from bmocap_jax.errors import ConfigError, DataError
+from bmocap_jax.errors import ConfigError
+from bmocap_jax.stages import trajectory as driver
 from bmocap_jax.synthesis import trajectory as traj
-from bmocap_jax.training import trajectory as driver
-
-EMBEDDED_DIR = "toy_data"  # where `train` writes the embedded dataset when no --data is given
-EMBEDDED_CLIPS = 280
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    group = sub.add_parser("trajectory", help="train, evaluate and use the root-trajectory recovery model")
+    group = sub.add_parser(
+        "trajectory", help="train, evaluate and use the root-trajectory recovery model"
+    )
     cmds = group.add_subparsers(dest="trajectory_command", metavar="ACTION")
     cmds.required = True
 
-    train = cmds.add_parser("train", help="train body features -> root features on a HumanML3D-layout folder")
-    train.add_argument("--data", type=Path, default=None,
-                       help=f"dataset (HumanML3D layout); default: the embedded dataset ({EMBEDDED_CLIPS} clips, "
-                            f"seed 0), written to WORKDIR/{EMBEDDED_DIR}")
+    train = cmds.add_parser(
+        "train", help="train body features -> root features on a HumanML3D-layout folder"
+    )
+    train.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="dataset (HumanML3D layout); default: the embedded dataset "
+        f"({driver.EMBEDDED_CLIPS} clips, "
+        f"seed 0), written to WORKDIR/{driver.EMBEDDED_DIR}",
+    )
     train.add_argument("--workdir", type=Path, required=True)
-    train.add_argument("--config", default="cpu_small", help="cpu_small | paper | experiments/FILE.py")
+    train.add_argument(
+        "--config", default="cpu_small", help="cpu_small | paper | experiments/FILE.py"
+    )
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="override a config field, e.g. --set model.depth=6 (repeatable)")
     train.add_argument("--steps", type=int, default=None, help="shorthand for --set run.steps=N")
@@ -35,20 +41,37 @@ def register(sub: argparse._SubParsersAction) -> None:
     train.add_argument("--resume", action="store_true", help="continue the run in WORKDIR")
     train.set_defaults(func=run_train)
 
-    ev = cmds.add_parser("eval", help="whole-clip root trajectory errors: model vs zero-velocity baseline")
+    ev = cmds.add_parser(
+        "eval", help="whole-clip root trajectory errors: model vs zero-velocity baseline"
+    )
     ev.add_argument("--workdir", type=Path, required=True)
-    ev.add_argument("--data", type=Path, default=None, help="dataset to evaluate on (default: the training data)")
+    ev.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="dataset to evaluate on (default: the training data)",
+    )
     ev.add_argument("--split", default="test")
     ev.add_argument("--out", type=Path, default=None, help="write the results as JSON")
-    ev.add_argument("--pin-root", choices=driver.PIN_MODES, default=None,
-                    help="feed the model each clip re-encoded with its pelvis held still (xz: ground plane, "
-                         "xyz: also height), as synthetic pelvis-centred motions are; score against the real trajectory")
-    ev.add_argument("--replace", default=",".join(traj.ROOT_GROUPS),
-                    help="comma-separated root groups the model predicts; the others come from the input "
-                         "features (e.g. root_linear_velocity,root_height keeps the encoded yaw rate)")
+    ev.add_argument(
+        "--pin-root",
+        choices=driver.PIN_MODES,
+        default=None,
+        help="feed the model each clip re-encoded with its pelvis held still (xz: ground plane, "
+        "xyz: also height), as synthetic pelvis-centred motions are; "
+        "score against the real trajectory",
+    )
+    ev.add_argument(
+        "--replace",
+        default=",".join(traj.ROOT_GROUPS),
+        help="comma-separated root groups the model predicts; the others come from the input "
+        "features (e.g. root_linear_velocity,root_height keeps the encoded yaw rate)",
+    )
     ev.set_defaults(func=run_eval)
 
-    rec = cmds.add_parser("recover", help="FEATS.npy (T,259|263) or (N,T,259|263) -> features with predicted root")
+    rec = cmds.add_parser(
+        "recover", help="FEATS.npy (T,259|263) or (N,T,259|263) -> features with predicted root"
+    )
     rec.add_argument("--workdir", type=Path, required=True)
     rec.add_argument("features", type=Path)
     rec.add_argument("out", type=Path)
@@ -64,43 +87,35 @@ def resolve_config(args: argparse.Namespace) -> trajectory_config.TrajectoryConf
     return trajectory_config.get_config(args.config, overrides)
 
 
-def _embedded_data(workdir: Path) -> Path:
-    from bmocap_jax.data import toy
-
-    root = workdir / EMBEDDED_DIR
-    if not (root / "toy.json").is_file():
-        print(f"no --data given: writing the embedded dataset ({EMBEDDED_CLIPS} clips) to {root}")
-        toy.write_toy_dataset(root, clips=EMBEDDED_CLIPS, seed=0)
-    return root
-
-
 def run_train(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
     ckpts = args.workdir / driver.CHECKPOINTS
     has_run = ckpts.is_dir() and any(ckpts.iterdir())
     if has_run and not args.resume:
-        raise ConfigError(f"{args.workdir} already holds a run; pass --resume to continue it or choose another --workdir")
+        raise ConfigError(
+            f"{args.workdir} already holds a run; "
+            "pass --resume to continue it or choose another --workdir"
+        )
     if args.resume and not has_run:
         raise ConfigError(f"--resume: {args.workdir} holds no checkpoint to continue")
-    data = args.data if args.data is not None else _embedded_data(args.workdir)
+    data = args.data if args.data is not None else driver.embedded_data(args.workdir)
     out = driver.train(cfg, args.workdir, data)
     last = out["last"]
-    print(f"trained to step {out['steps']} in {args.workdir}" + (f" ({out['resumed_from']})" if out["resumed_from"] else ""))
+    print(
+        f"trained to step {out['steps']} in {args.workdir}"
+        + (f" ({out['resumed_from']})" if out["resumed_from"] else "")
+    )
     if last:
-        print(f"loss {last['loss']:.4f}  feature {last['feature_loss']:.4f}  window trajectory {last['trajectory_loss_m']:.3f} m")
+        print(
+            f"loss {last['loss']:.4f}  feature {last['feature_loss']:.4f}  "
+            f"window trajectory {last['trajectory_loss_m']:.3f} m"
+        )
     return 0
-
-
-def _training_data(workdir: Path) -> Path:
-    run = workdir / "run.json"
-    if not run.is_file():
-        raise DataError(f"{workdir}: no run.json; pass --data")
-    return Path(json.loads(run.read_text())["config"]["data"])
 
 
 def run_eval(args: argparse.Namespace) -> int:
     tm = driver.load_trajectory_model(args.workdir)
-    data = args.data if args.data is not None else _training_data(args.workdir)
+    data = args.data if args.data is not None else driver.training_data_of(args.workdir)
     replace = tuple(g.strip() for g in args.replace.split(",") if g.strip())
     try:
         traj.root_dims(replace)
@@ -110,17 +125,12 @@ def run_eval(args: argparse.Namespace) -> int:
     result["data"] = str(data)
     print(driver.markdown_table(result))
     if args.out is not None:
-        io.write_json(args.out, result)
+        fileio.write_json(args.out, result)
         print(f"wrote {args.out}")
     return 0
 
 
 def run_recover(args: argparse.Namespace) -> int:
-    arr = layout.load_npy(args.features)
-    if arr.ndim not in (2, 3) or arr.shape[-1] not in (259, 263):
-        raise DataError(f"{args.features}: shape {arr.shape}, expected (T, 259|263) or (N, T, 259|263)")
-    single = arr.ndim == 2
-    out = driver.recover_trajectory(args.workdir, arr[None] if single else arr)
-    io.save_npy(args.out, out[0] if single else out)
-    print(f"wrote {args.out}: features {(out[0] if single else out).shape}")
+    out = driver.recover_file(driver.load_trajectory_model(args.workdir), args.features, args.out)
+    print(f"wrote {args.out}: features {out['shape']}")
     return 0

@@ -34,7 +34,11 @@ def _base_type(annotation):
 def parse_value(text: str, annotation, where: str):
     """Parse a command-line value by the field's type."""
     kind = _base_type(annotation)
-    if kind is type(None) or text.lower() in ("none", "null") and typing.get_origin(annotation) in (typing.Union, types.UnionType):
+    if (
+        kind is type(None)
+        or text.lower() in ("none", "null")
+        and typing.get_origin(annotation) in (typing.Union, types.UnionType)
+    ):
         return None
     if kind is bool:
         if text.lower() in ("1", "true", "yes", "on"):
@@ -102,7 +106,8 @@ def to_dict(config) -> dict:
 
 
 def from_dict(cls, data: Mapping[str, Any], where: str = "config"):
-    """Rebuild dataclass `cls` from `to_dict` output; unknown keys are errors, missing keep defaults."""
+    """Rebuild dataclass `cls` from `to_dict` output; unknown keys are errors, missing keep
+    defaults."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
@@ -133,12 +138,17 @@ def diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
     return out
 
 
-def check_same_model(saved: Mapping, config, where: str, sections: Sequence[str] = ("model",)) -> None:
+def check_same_model(
+    saved: Mapping, config, where: str, sections: Sequence[str] = ("model",)
+) -> None:
     """Raise if the config sections that define a model differ between a saved run and `config`."""
     now = to_dict(config)
     problems = [d for s in sections for d in diff({s: saved.get(s, {})}, {s: now[s]})]
     if problems:
-        raise ConfigError(f"{where}: the saved model config differs from the requested one: " + "; ".join(problems))
+        raise ConfigError(
+            f"{where}: the saved model config differs from the requested one: "
+            + "; ".join(problems)
+        )
 
 
 def load_config(name_or_path: str, presets: Mapping[str, Any]):
@@ -155,4 +165,6 @@ def load_config(name_or_path: str, presets: Mapping[str, Any]):
         if not hasattr(module, "get_config"):
             raise ConfigError(f"{path} defines no get_config()")
         return module.get_config()
-    raise ConfigError(f"unknown config {name_or_path!r}: use one of {', '.join(presets)} or a .py file")
+    raise ConfigError(
+        f"unknown config {name_or_path!r}: use one of {', '.join(presets)} or a .py file"
+    )

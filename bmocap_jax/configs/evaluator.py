@@ -19,8 +19,18 @@ import dataclasses
 
 from bmocap_jax.configs.base import apply_overrides, from_dict, load_config, to_dict
 
-__all__ = ["EvaluatorModelConfig", "EvaluatorTrainConfig", "PAPER", "CPU_SMALL", "PRESETS", "get_config",
-           "apply_overrides", "to_dict", "model_config_from_dict", "train_config_from_dict"]
+__all__ = [
+    "EvaluatorModelConfig",
+    "EvaluatorTrainConfig",
+    "PAPER",
+    "CPU_SMALL",
+    "PRESETS",
+    "get_config",
+    "apply_overrides",
+    "to_dict",
+    "model_config_from_dict",
+    "train_config_from_dict",
+]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -65,7 +65,9 @@ class DataConfig:
     batch_size: int = 256
     ratio: str = "1:2"  # real:synthetic windows; '1:0' = real only
     split: str = "train"
-    normalization: str = "dataset"  # 'dataset': the real data's Mean/Std; 'evaluator': std/5 on root+contacts
+    normalization: str = (
+        "dataset"  # 'dataset': the real data's Mean/Std; 'evaluator': std/5 on root+contacts
+    )
     synthetic_split: str = "all"
 
 

@@ -1,15 +1,6 @@
-"""Trajectory-recovery configuration: model, loss, optimiser, data and run fields.
-
-The paper describes the architecture (input projection, positional encoding, multi-layer
-transformer encoder, light head) but gives no sizes, optimiser, loss or schedule, so **every
-number of `paper` is our choice**: width 256, 4 pre-LN layers, 4 heads, MLP 1024, head
-hidden 128, dropout 0.1, bidirectional attention; inputs with root-relative joint velocities and
-the foot contacts zeroed (see `synthesis.trajectory` and docs/trajectory.md); random windows of 64..196 feature rows (whole
-clip if shorter), batch 64; AdamW 2e-4 (weight decay 1e-4), 1000 warm-up steps then cosine
-decay to 5%, gradient clipping at 1.0; smooth-L1 on the normalised root features plus
-0.5 x the planar trajectory error (metres) of the integrated window; 100k steps.
-`cpu_small`: width 64, 2 layers, no dropout, windows 32..128, 1500 steps; it trains on the
-embedded dataset in a few minutes on 2 CPU cores.
+"""Trajectory-recovery configuration: model, loss, optimiser, data and run fields, with the
+presets `paper` (the paper gives no numbers: every one is our choice) and `cpu_small`.
+See docs/trajectory.md#configs.
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bmocap_jax.data import io
+from bmocap_jax import fileio
 from bmocap_jax.errors import DataError
 from bmocap_jax.features.humanml3d import FEATURE_DIM
 from bmocap_jax.skeleton.topology import NUM_JOINTS
@@ -102,12 +102,14 @@ def read_split(root: str | Path, split: str) -> list[str]:
     path = _root(root) / f"{split}.txt"
     if not path.is_file():
         available = sorted(p.stem for p in Path(root).glob("*.txt"))
-        raise DataError(f"split file {path} not found (split files here: {', '.join(available) or 'none'})")
+        raise DataError(
+            f"split file {path} not found (split files here: {', '.join(available) or 'none'})"
+        )
     return [line.strip() for line in path.read_text().splitlines() if line.strip()]
 
 
 def write_split(root: str | Path, split: str, ids: Iterable[str]) -> None:
-    io.write_text(Path(root) / f"{split}.txt", "".join(f"{i}\n" for i in ids))
+    fileio.write_text(Path(root) / f"{split}.txt", "".join(f"{i}\n" for i in ids))
 
 
 def _float_or_zero(text: str) -> float:
@@ -136,10 +138,12 @@ def read_captions(path: str | Path) -> tuple[Caption, ...]:
 
 
 def write_captions(path: str | Path, captions: Sequence[Caption]) -> None:
-    io.write_text(path, "".join(c.to_line() + "\n" for c in captions))
+    fileio.write_text(path, "".join(c.to_line() + "\n" for c in captions))
 
 
-def _check_array(arr: np.ndarray, expected_tail: tuple[int, ...], path: Path, min_frames: int) -> np.ndarray:
+def _check_array(
+    arr: np.ndarray, expected_tail: tuple[int, ...], path: Path, min_frames: int
+) -> np.ndarray:
     if arr.ndim != 1 + len(expected_tail) or tuple(arr.shape[1:]) != expected_tail:
         want = "(T, " + ", ".join(map(str, expected_tail)) + ")"
         raise DataError(f"{path}: shape {tuple(arr.shape)}, expected {want}")
@@ -150,7 +154,9 @@ def _check_array(arr: np.ndarray, expected_tail: tuple[int, ...], path: Path, mi
     bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
     if bad.any():
         frames = np.flatnonzero(bad)
-        raise DataError(f"{path}: non-finite values in {bad.sum()} frames (first: {frames[:5].tolist()})")
+        raise DataError(
+            f"{path}: non-finite values in {bad.sum()} frames (first: {frames[:5].tolist()})"
+        )
     return arr.astype(np.float32, copy=False)
 
 
@@ -183,7 +189,12 @@ def validate_joints(arr: np.ndarray, where: str, min_frames: int = 2) -> np.ndar
     if arr.ndim == 3:
         return _check_array(arr, (NUM_JOINTS, 3), Path(where), min_frames)
     if arr.ndim == 4:
-        return np.stack([_check_array(a, (NUM_JOINTS, 3), Path(f"{where}[{i}]"), min_frames) for i, a in enumerate(arr)])
+        return np.stack(
+            [
+                _check_array(a, (NUM_JOINTS, 3), Path(f"{where}[{i}]"), min_frames)
+                for i, a in enumerate(arr)
+            ]
+        )
     raise DataError(f"{where}: shape {arr.shape}, expected (T, 22, 3) or (N, T, 22, 3)")
 
 
@@ -191,12 +202,21 @@ def validate_features(arr: np.ndarray, where: str, min_frames: int = 1) -> np.nd
     """Check a features array given by a user: (T, 263) or (N, T, 263), finite."""
     arr = np.asarray(arr)
     if arr.ndim not in (2, 3) or arr.shape[-1] != FEATURE_DIM:
-        raise DataError(f"{where}: shape {arr.shape}, expected (T, {FEATURE_DIM}) or (N, T, {FEATURE_DIM})")
+        raise DataError(
+            f"{where}: shape {arr.shape}, expected (T, {FEATURE_DIM}) or (N, T, {FEATURE_DIM})"
+        )
     if arr.ndim == 2:
         return _check_array(arr, (FEATURE_DIM,), Path(where), min_frames)
     if arr.ndim == 3:
-        return np.stack([_check_array(a, (FEATURE_DIM,), Path(f"{where}[{i}]"), min_frames) for i, a in enumerate(arr)])
-    raise DataError(f"{where}: shape {arr.shape}, expected (T, {FEATURE_DIM}) or (N, T, {FEATURE_DIM})")
+        return np.stack(
+            [
+                _check_array(a, (FEATURE_DIM,), Path(f"{where}[{i}]"), min_frames)
+                for i, a in enumerate(arr)
+            ]
+        )
+    raise DataError(
+        f"{where}: shape {arr.shape}, expected (T, {FEATURE_DIM}) or (N, T, {FEATURE_DIM})"
+    )
 
 
 def load_mean_std(root: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -215,8 +235,8 @@ def load_mean_std(root: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_mean_std(root: str | Path, mean: np.ndarray, std: np.ndarray) -> None:
-    io.save_npy(Path(root) / "Mean.npy", np.asarray(mean, np.float32))
-    io.save_npy(Path(root) / "Std.npy", np.asarray(std, np.float32))
+    fileio.save_npy(Path(root) / "Mean.npy", np.asarray(mean, np.float32))
+    fileio.save_npy(Path(root) / "Std.npy", np.asarray(std, np.float32))
 
 
 def read_groups(root: str | Path) -> dict[str, str]:
@@ -240,7 +260,7 @@ def write_groups(root: str | Path, groups: dict[str, str]) -> None:
     writer.writerow(["id", "group"])
     for clip_id in sorted(groups):
         writer.writerow([clip_id, groups[clip_id]])
-    io.write_text(Path(root) / GROUPS_FILE, buf.getvalue())
+    fileio.write_text(Path(root) / GROUPS_FILE, buf.getvalue())
 
 
 def write_clip(
@@ -253,9 +273,9 @@ def write_clip(
     """Write whichever parts are given, each file atomically."""
     root = Path(root)
     if joints is not None:
-        io.save_npy(root / JOINTS_DIR / f"{clip_id}.npy", np.asarray(joints, np.float32))
+        fileio.save_npy(root / JOINTS_DIR / f"{clip_id}.npy", np.asarray(joints, np.float32))
     if features is not None:
-        io.save_npy(root / FEATURES_DIR / f"{clip_id}.npy", np.asarray(features, np.float32))
+        fileio.save_npy(root / FEATURES_DIR / f"{clip_id}.npy", np.asarray(features, np.float32))
     if captions:
         write_captions(root / TEXTS_DIR / f"{clip_id}.txt", captions)
 

@@ -1,21 +1,8 @@
 """Motion-X++ in its HumanML3D (263-dim) format, read as one grouped dataset.
 
-Two folder layouts are recognised (subset names are matched case-insensitively):
-
-    ROOT/<subset>/new_joint_vecs/NAME.npy     (+ optional new_joints/, texts/ beside it)
-    ROOT/new_joint_vecs/<subset>/NAME.npy     (+ optional ROOT/new_joints/<subset>/, ROOT/texts/<subset>/)
-
-Names may sit in further subfolders. Clip IDs are "subset/name" (name keeps its subfolders),
-`Clip.group` is the subset, and `PAPER_GROUPS` gives the paper's Daily / Sports / Dance groups
-(idea400, haa500, music; the other subsets only count toward Overall; inferred from the paper's
-identical numbers).
-
-Motion-X data is 30 fps and the released conversion is not resampled. With
-`fps=20` the loader resamples joints (new_joints, or decode(features) when there are none):
-bone directions by SLERP, root linearly, bone lengths kept, and re-encodes the features with
-the HumanML3D codec. `undo_double_translation=True` halves the root displacement, undoing the
-translation that IDEA-Research/Motion-X's raw_pose_processing.py adds twice (issue #113). Both
-are off by default: the data is returned as released.
+Clips are grouped by subset (and the paper's Daily / Sports / Dance groups); optional 30 -> 20
+fps resampling and a fix for the doubled translation re-encode the features. Layouts and
+options: docs/data_io.md, "Motion-X++".
 """
 
 from __future__ import annotations
@@ -28,8 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from bmocap_jax.data import humanml3d as layout
+from bmocap_jax.data.bvh import bucket, bucket_frames, humanml3d_features
 from bmocap_jax.data.humanml3d import Clip, LoadResult, Problem
 from bmocap_jax.errors import DataError
+from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.skeleton import rotations as rot
 from bmocap_jax.skeleton import topology as topo
 
@@ -145,7 +134,7 @@ def load_motionx(
             min_frames=1 if transform else min_frames,
             max_frames=None if transform else max_frames,
         )
-        tag = lambda cid: f"{subset}/{cid[len(prefix) :]}"  # noqa: E731
+        tag = lambda cid, subset=subset, prefix=prefix: f"{subset}/{cid[len(prefix) :]}"
         problems += [Problem(tag(p.id), p.reason) for p in res.problems]
         for clip in res.clips:
             clip.id, clip.group = tag(clip.id), subset
@@ -172,19 +161,14 @@ def load_motionx(
 
 def decode_features(features: np.ndarray) -> np.ndarray:
     """new_joints = decode(features), (T, 22, 3); padded so clip lengths share compilations."""
-    from bmocap_jax.data.bvh import _bucket_frames
-    from bmocap_jax.features import humanml3d as codec
-
     n = features.shape[0]
-    padded = np.zeros((_bucket_frames(n), features.shape[1]), np.float32)
+    padded = np.zeros((bucket_frames(n), features.shape[1]), np.float32)
     padded[:n] = features  # decoding is causal: the padding never changes earlier frames
     return np.asarray(codec.decode(jnp.asarray(padded)))[:n]
 
 
 def _transform(clip: Clip, fps: float | None, source_fps: float, undo: bool, mode: str) -> None:
     """Resample and/or undo the doubled translation; re-encode features, new_joints = decode."""
-    from bmocap_jax.data.bvh import humanml3d_features
-
     joints = clip.joints if clip.joints is not None else decode_features(clip.features)
     if undo:
         joints = undo_translation_doubling(joints)
@@ -254,7 +238,7 @@ def _great_circle(d0: jax.Array, d1: jax.Array, t: jax.Array) -> jax.Array:
 
 def _great_circle_rows(d0: np.ndarray, d1: np.ndarray, t: np.ndarray) -> np.ndarray:
     n = d0.shape[0]
-    size = max(1024, 1 << max(0, int(n - 1).bit_length()))  # few distinct shapes to compile
+    size = bucket(n)
     pad = lambda a, fill: np.concatenate([a, np.broadcast_to(fill, (size - n,) + a.shape[1:])])  # noqa: E731
     out = _great_circle(
         jnp.asarray(pad(d0, (0.0, 1.0, 0.0)), jnp.float32),

@@ -14,7 +14,14 @@ from collections.abc import Iterator, Sequence
 import grain
 import numpy as np
 
-from bmocap_jax.data.sources import FeatureClips, Normalize, RandomWindow, bucket_length, pad_clips
+from bmocap_jax.data.sources import (
+    FeatureClips,
+    Normalize,
+    RandomPaddedWindow,
+    RandomWindow,
+    bucket_length,
+    pad_clips,
+)
 from bmocap_jax.errors import ConfigError, DataError
 
 
@@ -71,7 +78,10 @@ def training_batches(
         weights.append(real_weight)
     if syn_weight > 0:
         if synthetic is None or len(synthetic) == 0:
-            raise ConfigError(f"ratio {real_weight}:{syn_weight} asks for synthetic windows but no synthetic data was given")
+            raise ConfigError(
+                f"ratio {real_weight}:{syn_weight} asks for synthetic windows "
+                "but no synthetic data was given"
+            )
         parts.append(window_dataset(synthetic, window, seed + 1, mean, std).map(_strip))
         weights.append(syn_weight)
     mixed = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights=weights)
@@ -102,3 +112,26 @@ def iterate_padded(
             mask = np.concatenate([mask, np.zeros((extra, mask.shape[1]), bool)])
             indices = np.concatenate([indices, np.full((extra,), -1, np.int32)])
         yield padded, mask, indices
+
+
+def padded_window_batches(
+    clips: FeatureClips,
+    *,
+    min_window: int,
+    max_window: int,
+    batch_size: int,
+    seed: int,
+    start_probability: float = 0.0,
+) -> grain.MapDataset:
+    """Infinite, reshuffled-per-epoch batches {'features': (B, max_window, 263),
+    'mask': (B, max_window)}."""
+    if not 2 <= min_window <= max_window:
+        raise ConfigError(
+            "data windows must satisfy 2 <= min_window <= max_window, "
+            f"got {min_window}..{max_window}"
+        )
+    return (
+        grain.MapDataset.source(clips).seed(seed).shuffle().repeat()
+        .random_map(RandomPaddedWindow(min_window, max_window, start_probability))
+        .batch(batch_size, drop_remainder=True)
+    )

@@ -17,14 +17,17 @@ from bmocap_jax.data.humanml3d import Clip
 
 @dataclasses.dataclass
 class FeatureClips:
-    """Whole clips' features in memory: element i -> {'features': (T, D), 'length', 'index', 'source'}."""
+    """Whole clips' features in memory: element i -> {'features': (T, D), 'length', 'index',
+    'source'}."""
 
     features: list[np.ndarray]
     ids: list[str]
     source: int = 0  # 0 real, 1 synthetic (carried into batches for per-source weights)
 
     @classmethod
-    def from_clips(cls, clips: Sequence[Clip], source: int = 0, min_frames: int = 1) -> FeatureClips:
+    def from_clips(
+        cls, clips: Sequence[Clip], source: int = 0, min_frames: int = 1
+    ) -> FeatureClips:
         kept = [c for c in clips if c.features is not None and c.features.shape[0] >= min_frames]
         return cls([np.asarray(c.features, np.float32) for c in kept], [c.id for c in kept], source)
 
@@ -61,10 +64,15 @@ class Normalize:
     std: np.ndarray
 
     def __call__(self, element: dict) -> dict:
-        return {**element, "features": ((element["features"] - self.mean) / self.std).astype(np.float32)}
+        return {
+            **element,
+            "features": ((element["features"] - self.mean) / self.std).astype(np.float32),
+        }
 
 
-def pad_clips(arrays: Sequence[np.ndarray], length: int | None = None, multiple: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def pad_clips(
+    arrays: Sequence[np.ndarray], length: int | None = None, multiple: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """Stack (T_i, ...) arrays into (B, T, ...) zero-padded plus a (B, T) boolean mask.
 
     T is `length` if given, else the longest clip rounded up to a multiple of `multiple`.
@@ -85,3 +93,25 @@ def pad_clips(arrays: Sequence[np.ndarray], length: int | None = None, multiple:
 def bucket_length(n: int, bucket: int = 64) -> int:
     """Round up to a multiple of `bucket` (few distinct padded shapes, few compiles)."""
     return -(-n // bucket) * bucket
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomPaddedWindow:
+    """A window of uniform length in [min_window, max_window] (cut to the clip), starting at the
+    clip's first row with probability `start_probability`, else at a uniform start; zero-padded
+    to max_window rows with a boolean mask."""
+
+    min_window: int
+    max_window: int
+    start_probability: float = 0.0
+
+    def __call__(self, element: dict, rng: np.random.Generator) -> dict:
+        feats = element["features"]
+        n = feats.shape[0]
+        length = min(n, int(rng.integers(self.min_window, self.max_window + 1)))
+        at_start = self.start_probability > 0 and rng.random() < self.start_probability
+        start = 0 if at_start else int(rng.integers(0, n - length + 1))
+        out = np.zeros((self.max_window, feats.shape[1]), np.float32)
+        out[:length] = feats[start : start + length]
+        mask = np.arange(self.max_window) < length
+        return {"features": out, "mask": mask}

@@ -47,18 +47,97 @@ OTHER = POS_INDEX["OTHER"]
 
 # Words whose class overrides their spaCy POS; looked up in this order (first list wins).
 VIP_WORDS: dict[str, tuple[str, ...]] = {
-    "Loc_VIP": ("left", "right", "clockwise", "counterclockwise", "anticlockwise", "forward", "back",
-                "backward", "up", "down", "straight", "curve"),
-    "Body_VIP": ("arm", "chin", "foot", "feet", "face", "hand", "mouth", "leg", "waist", "eye", "knee",
-                 "shoulder", "thigh"),
-    "Obj_VIP": ("stair", "dumbbell", "chair", "window", "floor", "car", "ball", "handrail", "baseball",
-                "basketball"),
-    "Act_VIP": ("walk", "run", "swing", "pick", "bring", "kick", "put", "squat", "throw", "hop", "dance",
-                "jump", "turn", "stumble", "stop", "sit", "lift", "lower", "raise", "wash", "stand",
-                "kneel", "stroll", "rub", "bend", "balance", "flap", "jog", "shuffle", "lean", "rotate",
-                "spin", "spread", "climb"),
-    "Desc_VIP": ("slowly", "carefully", "fast", "careful", "slow", "quickly", "happy", "angry", "sad",
-                 "happily", "angrily", "sadly"),
+    "Loc_VIP": (
+        "left",
+        "right",
+        "clockwise",
+        "counterclockwise",
+        "anticlockwise",
+        "forward",
+        "back",
+        "backward",
+        "up",
+        "down",
+        "straight",
+        "curve",
+    ),
+    "Body_VIP": (
+        "arm",
+        "chin",
+        "foot",
+        "feet",
+        "face",
+        "hand",
+        "mouth",
+        "leg",
+        "waist",
+        "eye",
+        "knee",
+        "shoulder",
+        "thigh",
+    ),
+    "Obj_VIP": (
+        "stair",
+        "dumbbell",
+        "chair",
+        "window",
+        "floor",
+        "car",
+        "ball",
+        "handrail",
+        "baseball",
+        "basketball",
+    ),
+    "Act_VIP": (
+        "walk",
+        "run",
+        "swing",
+        "pick",
+        "bring",
+        "kick",
+        "put",
+        "squat",
+        "throw",
+        "hop",
+        "dance",
+        "jump",
+        "turn",
+        "stumble",
+        "stop",
+        "sit",
+        "lift",
+        "lower",
+        "raise",
+        "wash",
+        "stand",
+        "kneel",
+        "stroll",
+        "rub",
+        "bend",
+        "balance",
+        "flap",
+        "jog",
+        "shuffle",
+        "lean",
+        "rotate",
+        "spin",
+        "spread",
+        "climb",
+    ),
+    "Desc_VIP": (
+        "slowly",
+        "carefully",
+        "fast",
+        "careful",
+        "slow",
+        "quickly",
+        "happy",
+        "angry",
+        "sad",
+        "happily",
+        "angrily",
+        "sadly",
+    ),
 }
 SOS, EOS, UNK = "sos", "eos", "unk"
 SPECIAL_WORDS = (SOS, EOS, UNK)
@@ -126,14 +205,16 @@ def token_ids(token: str, vocab: Vocabulary) -> tuple[int, int]:
 
 
 def caption_tokens(caption: Caption) -> tuple[str, ...]:
-    """The caption's tokens; captions without tokens fall back to its lower-case words (POS OTHER)."""
+    """The caption's tokens; captions without tokens fall back to its lower-case words
+    (POS OTHER)."""
     if caption.tokens:
         return tuple(caption.tokens)
     return tuple(f"{w}/OTHER" for w in re.findall(r"[a-z]+", caption.text.lower()))
 
 
 def wrap_tokens(tokens: Sequence[str], max_text_len: int = MAX_TEXT_LEN) -> tuple[list[str], int]:
-    """Crop to max_text_len, add sos/eos, pad with unk to max_text_len + 2; returns (tokens, sent_len)."""
+    """Crop to max_text_len, add sos/eos, pad with unk to max_text_len + 2; returns
+    (tokens, sent_len)."""
     body = list(tokens[:max_text_len])
     wrapped = [f"{SOS}/OTHER"] + body + [f"{EOS}/OTHER"]
     sent_len = len(wrapped)
@@ -149,18 +230,25 @@ def encode_tokens(
     return ids[:, 0], ids[:, 1], sent_len
 
 
-def encode_captions(captions: Sequence[Caption], vocab: Vocabulary, max_text_len: int = MAX_TEXT_LEN):
+def encode_captions(
+    captions: Sequence[Caption], vocab: Vocabulary, max_text_len: int = MAX_TEXT_LEN
+):
     """Captions -> word ids (N, L+2), POS ids (N, L+2), sent_len (N,)."""
     out = [encode_tokens(caption_tokens(c), vocab, max_text_len) for c in captions]
     if not out:
         width = max_text_len + 2
-        return np.zeros((0, width), np.int32), np.zeros((0, width), np.int32), np.zeros((0,), np.int32)
+        return (
+            np.zeros((0, width), np.int32),
+            np.zeros((0, width), np.int32),
+            np.zeros((0,), np.int32),
+        )
     return (np.stack([o[0] for o in out]), np.stack([o[1] for o in out]),
             np.array([o[2] for o in out], np.int32))
 
 
 def text_inputs(word_ids, pos_ids, word_vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ids -> the evaluator's inputs: word vectors (..., L, dim_word) and POS one-hot (..., L, 15)."""
+    """Ids -> the evaluator's inputs: word vectors (..., L, dim_word) and POS one-hot
+    (..., L, 15)."""
     word_vecs = np.asarray(word_vectors, np.float32)[np.asarray(word_ids)]
     pos_onehot = np.eye(len(POS_CLASSES), dtype=np.float32)[np.asarray(pos_ids)]
     return word_vecs, pos_onehot
@@ -199,7 +287,8 @@ def load_glove(glove_dir: str | Path, prefix: str = "our_vab") -> tuple[Vocabula
     missing = [n for n in names if not (glove_dir / n).is_file()]
     if missing:
         raise DataError(
-            f"GloVe folder {glove_dir}: missing {', '.join(missing)}. These files ship with the T2M "
+            f"GloVe folder {glove_dir}: missing {', '.join(missing)}. "
+            "These files ship with the T2M "
             "evaluator download (folder glove/ of EricGuo5513/text-to-motion or T2M-GPT's "
             "prepare/download_glove.sh); they are never downloaded automatically. Without them, "
             "train an evaluator with a learned vocabulary (--set text=vocab)."
@@ -207,11 +296,15 @@ def load_glove(glove_dir: str | Path, prefix: str = "our_vab") -> tuple[Vocabula
     try:
         vectors = np.load(glove_dir / names[0], allow_pickle=False)
     except Exception as exc:  # noqa: BLE001
-        raise DataError(f"{glove_dir / names[0]}: unreadable ({type(exc).__name__}: {exc})") from exc
+        raise DataError(
+            f"{glove_dir / names[0]}: unreadable ({type(exc).__name__}: {exc})"
+        ) from exc
     words = _read_pickle(glove_dir / names[1])
     word2idx = _read_pickle(glove_dir / names[2])
     if vectors.ndim != 2 or not isinstance(words, (list, tuple)) or not isinstance(word2idx, dict):
-        raise DataError(f"GloVe folder {glove_dir}: expected (V, D) vectors, a word list and a word->index dict")
+        raise DataError(
+            f"GloVe folder {glove_dir}: expected (V, D) vectors, a word list and a word->index dict"
+        )
     rows = []
     for w in words:
         k = word2idx.get(w)
@@ -265,7 +358,8 @@ def build_eval_items(
 
 
 def round_length(n: int, coin: float, unit: int = UNIT_LENGTH) -> int:
-    """The protocol's length: floor(n/unit)*unit when coin >= 1/3 (probability 2/3), else one unit less."""
+    """The protocol's length: floor(n/unit)*unit when coin >= 1/3 (probability 2/3), else one
+    unit less."""
     units = n // unit if coin >= 1.0 / 3.0 else n // unit - 1
     return max(units, 0) * unit
 
@@ -281,7 +375,9 @@ def item_rng(seed: int, repeat: int, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(repeat), int(index)])
 
 
-def normalize_pad(x: np.ndarray, mean: np.ndarray | None, std: np.ndarray | None, length: int) -> np.ndarray:
+def normalize_pad(
+    x: np.ndarray, mean: np.ndarray | None, std: np.ndarray | None, length: int
+) -> np.ndarray:
     """(t, D) -> (length, D): normalised, then zero-padded (or cut) to `length`."""
     x = np.asarray(x, np.float32)
     if mean is not None:
@@ -352,10 +448,14 @@ class TextMotionEvalSource:
         key = (index, cap)
         if key not in self._text_cache:
             caption = self.items[index].captions[cap]
-            self._text_cache[key] = encode_tokens(caption_tokens(caption), self.vocab, self.max_text_len)
+            self._text_cache[key] = encode_tokens(
+                caption_tokens(caption), self.vocab, self.max_text_len
+            )
         return self._text_cache[key]
 
-    def _pred(self, item: EvalItem, offset: int, m: int, coin: float, offset_u: float) -> tuple[np.ndarray, int]:
+    def _pred(
+        self, item: EvalItem, offset: int, m: int, coin: float, offset_u: float
+    ) -> tuple[np.ndarray, int]:
         assert self.pred_features is not None
         if self.pred_window == "full":
             x = self.pred_features.get(item.name)
@@ -382,7 +482,9 @@ class TextMotionEvalSource:
             "word_ids": word_ids,
             "pos_ids": pos_ids,
             "sent_len": np.int32(sent_len),
-            "motion": normalize_pad(clip[offset : offset + m], self.mean, self.std, self.max_motion_length),
+            "motion": normalize_pad(
+                clip[offset : offset + m], self.mean, self.std, self.max_motion_length
+            ),
             "length": np.int32(min(m, self.max_motion_length)),
             "offset": np.int32(offset),
         }
@@ -412,7 +514,10 @@ def load_predictions(
     """
     pred_dir = Path(pred_dir)
     if not (pred_dir / layout.FEATURES_DIR).is_dir():
-        raise DataError(f"prediction folder {pred_dir}: no {layout.FEATURES_DIR}/ (expected the HumanML3D layout)")
+        raise DataError(
+            f"prediction folder {pred_dir}: no {layout.FEATURES_DIR}/ "
+            "(expected the HumanML3D layout)"
+        )
     out: dict[str, np.ndarray] = {}
     missing = []
     for it in items:
@@ -427,8 +532,10 @@ def load_predictions(
             missing.append(it.clip_id)
     if missing:
         shown = ", ".join(sorted(set(missing))[:10])
-        raise DataError(f"prediction folder {pred_dir}: {len(set(missing))} clips have no prediction "
-                        f"in {layout.FEATURES_DIR}/ ({shown}{' ...' if len(set(missing)) > 10 else ''})")
+        raise DataError(
+            f"prediction folder {pred_dir}: {len(set(missing))} clips have no prediction "
+            f"in {layout.FEATURES_DIR}/ ({shown}{' ...' if len(set(missing)) > 10 else ''})"
+        )
     return out
 
 

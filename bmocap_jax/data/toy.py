@@ -1,18 +1,8 @@
-"""The embedded default dataset: procedural, physically sensible motions on the HumanML3D skeleton.
+"""The embedded default dataset: procedural motions on the HumanML3D skeleton.
 
-Each clip comes from one of `FAMILIES` (walk, run, jump, squat, wave, kick, punch, turn, sit down,
-arm circles, bend, side step, jumping jacks, lunge) with randomly drawn parameters (speed,
-amplitude, direction, side, repetitions, style). A clip is described by per-frame *controls*
-(pelvis path and heading, torso bend, head, arm angles, ankle targets on the ground) and turned
-into joints by `build_poses`, a jitted function: torso, arms and head by forward construction,
-legs by analytic two-bone IK onto the ankle targets, so planted feet stay exactly still and foot
-contacts make sense. The pelvis is lowered wherever a leg could not otherwise reach its target.
-
-Clips are written in the HumanML3D layout (features from the project's codec, `new_joints` as the
-decoded features, like the released data), with three captions each, `groups.csv` holding the
-family, and split files; families named in `holdout` go to an `ood.txt` split only.
-Randomness: clip i of seed s uses numpy's Generator seeded with (s, i), so the same seed gives the
-same bytes and the clip count does not change earlier clips.
+Per-frame controls of 14 motion families become joints in the jitted `build_poses` (legs by
+`kinematics.two_bone_ik`, so planted feet stay still), written in the HumanML3D layout.
+See docs/data_io.md, "The embedded toy dataset".
 """
 
 from __future__ import annotations
@@ -25,10 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bmocap_jax import fileio
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.data import io
 from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.features.normalization import group_averaged_stats
+from bmocap_jax.skeleton import kinematics as kin
 from bmocap_jax.skeleton import rotations as rot
 from bmocap_jax.skeleton import topology as topo
 
@@ -108,7 +99,9 @@ class Controls:
         )
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {f.name: np.asarray(getattr(self, f.name), np.float32) for f in dataclasses.fields(self)}
+        return {
+            f.name: np.asarray(getattr(self, f.name), np.float32) for f in dataclasses.fields(self)
+        }
 
 
 # --------------------------------------------------------------------------------------------
@@ -121,19 +114,6 @@ _Z = jnp.array([0.0, 0.0, 1.0])
 
 def _about(axis, angle):
     return rot.quat_about_axis(axis, angle)
-
-
-def _two_bone(hip, target, a, b, pole):
-    """Knee and reached ankle for thigh a and shin b, knee bending toward `pole`."""
-    d_vec = target - hip
-    dist = jnp.linalg.norm(d_vec, axis=-1, keepdims=True)
-    u = d_vec / jnp.maximum(dist, 1e-6)
-    d = jnp.clip(dist, abs(a - b) + 1e-3, a + b - 1e-4)
-    x = (a * a - b * b + d * d) / (2.0 * d)
-    h = jnp.sqrt(jnp.maximum(a * a - x * x, 0.0))
-    p = pole - jnp.sum(pole * u, -1, keepdims=True) * u
-    p = p / jnp.maximum(jnp.linalg.norm(p, axis=-1, keepdims=True), 1e-6)
-    return hip + x * u + h * p, hip + d * u
 
 
 def _rest(k: int):
@@ -180,9 +160,15 @@ def _build_poses(c: dict[str, jax.Array]) -> jax.Array:
 
     # Arms.
     down = jnp.broadcast_to(-_Y, t_shape + (3,))
-    for side, (collar, shoulder, elbow, wrist, sign) in enumerate(((13, 16, 18, 20, 1.0), (14, 17, 19, 21, -1.0))):
-        joints[collar] = joints[9] + rot.qrot(chest, jnp.broadcast_to(_rest(collar), t_shape + (3,)))
-        joints[shoulder] = joints[collar] + rot.qrot(chest, jnp.broadcast_to(_rest(shoulder), t_shape + (3,)))
+    for side, (collar, shoulder, elbow, wrist, sign) in enumerate(
+        ((13, 16, 18, 20, 1.0), (14, 17, 19, 21, -1.0))
+    ):
+        joints[collar] = joints[9] + rot.qrot(
+            chest, jnp.broadcast_to(_rest(collar), t_shape + (3,))
+        )
+        joints[shoulder] = joints[collar] + rot.qrot(
+            chest, jnp.broadcast_to(_rest(shoulder), t_shape + (3,))
+        )
         arm_q = rot.qmul(chest, _about(_X, -c["arm_swing"][:, side]))
         arm_q = rot.qmul(arm_q, _about(_Z, sign * c["arm_abduction"][:, side]))
         arm_q = rot.qmul(arm_q, _about(_Y, sign * c["arm_twist"][:, side]))
@@ -192,11 +178,18 @@ def _build_poses(c: dict[str, jax.Array]) -> jax.Array:
 
     # Legs: analytic IK, knees toward the heading (slightly outward), feet from pitch and yaw.
     left = rot.qrot(heading, jnp.broadcast_to(_X, t_shape + (3,)))
-    for side, (hip, knee, ankle, foot, sign) in enumerate(((1, 4, 7, 10, 1.0), (2, 5, 8, 11, -1.0))):
+    for side, (hip, knee, ankle, foot, sign) in enumerate(
+        ((1, 4, 7, 10, 1.0), (2, 5, 8, 11, -1.0))
+    ):
         pole = forward + 0.15 * sign * left
-        joints[knee], joints[ankle] = _two_bone(joints[hip], c["ankles"][:, side], L[knee], L[ankle], pole)
+        joints[knee], joints[ankle] = kin.two_bone_ik(
+            joints[hip], c["ankles"][:, side], L[knee], L[ankle], pole
+        )
         foot_heading = rot.qmul(heading, _about(_Y, sign * c["foot_yaw"][:, side]))
-        toe_dir = rot.qrot(rot.qmul(foot_heading, _about(_X, c["foot_pitch"][:, side])), jnp.broadcast_to(_Z, t_shape + (3,)))
+        toe_dir = rot.qrot(
+            rot.qmul(foot_heading, _about(_X, c["foot_pitch"][:, side])),
+            jnp.broadcast_to(_Z, t_shape + (3,)),
+        )
         joints[foot] = joints[ankle] + L[foot] * toe_dir
     return jnp.stack(joints, axis=-2)
 
@@ -204,7 +197,10 @@ def _build_poses(c: dict[str, jax.Array]) -> jax.Array:
 # Generating data runs this program far more than it compiles it, so it is always compiled with
 # XLA's default optimisation, even in a process that asks for cheap compiles
 # (JAX_DISABLE_MOST_OPTIMIZATIONS, as the tests do): unoptimised, it runs 30 times slower.
-_DEFAULT_OPTIMISATION = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
+_DEFAULT_OPTIMISATION = {
+    "xla_backend_optimization_level": 3,
+    "xla_llvm_disable_expensive_passes": False,
+}
 build_poses = jax.jit(_build_poses, compiler_options=_DEFAULT_OPTIMISATION)
 build_poses.__doc__ = _build_poses.__doc__
 
@@ -257,12 +253,15 @@ def _gait(
         phase = cadence * t + start_phase + 0.5 * foot
         cycle = np.floor(phase)
         frac = phase - cycle
+
         # footprint of cycle k: path point at the middle of its stance
-        def footprint(k):
+        def footprint(k, foot=foot, sign=sign):
             tm = (k + stance / 2 - start_phase - 0.5 * foot) / cadence
             i = np.clip(np.interp(tm, t, np.arange(n)), 0, n - 1)
             p = np.array([np.interp(i, np.arange(n), path[:, d]) for d in range(3)], np.float32)
-            sv = np.array([np.interp(i, np.arange(n), side_vec[:, d]) for d in range(3)], np.float32)
+            sv = np.array(
+                [np.interp(i, np.arange(n), side_vec[:, d]) for d in range(3)], np.float32
+            )
             p = p + sign * width / 2 * sv
             p[1] = ANKLE_HEIGHT
             return p
@@ -326,13 +325,26 @@ def _walk(rng, t):
     c.yaw = yaw
     c.pelvis = path + np.array([0, 0.93, 0], np.float32)
     cadence = speed / (2 * step)
-    phase = _gait(c, t, path, yaw, cadence, stance=0.6, lift=rng.uniform(0.06, 0.12), width=rng.uniform(0.14, 0.2))
+    phase = _gait(
+        c,
+        t,
+        path,
+        yaw,
+        cadence,
+        stance=0.6,
+        lift=rng.uniform(0.06, 0.12),
+        width=rng.uniform(0.14, 0.2),
+    )
     c.pelvis[:, 1] += 0.015 * np.cos(4 * np.pi * phase)
     c.torso_twist = -0.12 * np.sin(2 * np.pi * phase).astype(np.float32)
     c.torso_pitch += rng.uniform(0.0, 0.12)
     _arm_swing(c, phase, rng.uniform(0.2, 0.55), rng.uniform(0.15, 0.45))
     pace = "slowly" if speed < 1.05 else ("quickly" if speed > 1.35 else "at a normal pace")
-    direction = "forward" if turn == 0.0 else ("in a curve to the left" if turn > 0 else "in a curve to the right")
+    direction = (
+        "forward"
+        if turn == 0.0
+        else ("in a curve to the left" if turn > 0 else "in a curve to the right")
+    )
     return c, {"pace": pace, "direction": direction}
 
 
@@ -350,7 +362,10 @@ def _run(rng, t):
     c.torso_pitch += rng.uniform(0.1, 0.25)
     c.torso_twist = -0.18 * np.sin(2 * np.pi * phase).astype(np.float32)
     _arm_swing(c, phase, rng.uniform(0.5, 0.9), rng.uniform(1.1, 1.5))
-    return c, {"pace": "fast" if speed > 2.7 else "", "direction": "forward" if turn == 0.0 else "in a curve"}
+    return c, {
+        "pace": "fast" if speed > 2.7 else "",
+        "direction": "forward" if turn == 0.0 else "in a curve",
+    }
 
 
 def _jump(rng, t):
@@ -369,13 +384,19 @@ def _jump(rng, t):
     flight = np.sqrt(8 * height / 9.81)
     for j in range(jumps):
         t0 = 0.4 + j * period
-        crouch += depth * (_pulse(t, t0, 0.35, 0.0, 0.2) + 0.7 * _pulse(t, t0 + 0.55 + flight, 0.1, 0.0, 0.35))
+        crouch += depth * (
+            _pulse(t, t0, 0.35, 0.0, 0.2) + 0.7 * _pulse(t, t0 + 0.55 + flight, 0.1, 0.0, 0.35)
+        )
         u = (t - (t0 + 0.55)) / flight
         air = (u > 0) & (u < 1)
         airborne |= air
         lift += np.where(air, 4 * height * u * (1 - u), 0.0).astype(np.float32)
         offset += distance * _smoothstep(np.clip(u, 0, 1)).astype(np.float32)
-    c.pelvis = (np.array([0, 0.93, 0], np.float32) + offset[:, None] * forward - 0.06 * crouch[:, None] * forward).astype(np.float32)
+    c.pelvis = (
+        np.array([0, 0.93, 0], np.float32)
+        + offset[:, None] * forward
+        - 0.06 * crouch[:, None] * forward
+    ).astype(np.float32)
     c.pelvis[:, 1] += lift - crouch
     _place_feet_standing(c, 0.2)
     base = c.ankles.copy()
@@ -395,7 +416,9 @@ def _squat(rng, t):
     reps = int(rng.integers(1, 5))
     depth = rng.uniform(0.25, 0.45)
     period = (t[-1] - 0.4) / reps
-    down = sum(_pulse(t, 0.2 + r * period, 0.45 * period, 0.1 * period, 0.4 * period) for r in range(reps))
+    down = sum(
+        _pulse(t, 0.2 + r * period, 0.45 * period, 0.1 * period, 0.4 * period) for r in range(reps)
+    )
     c.pelvis[:, 1] -= depth * down
     c.pelvis -= (0.35 * depth * down)[:, None] * forward
     _place_feet_standing(c, rng.uniform(0.25, 0.4))
@@ -421,7 +444,9 @@ def _wave(rng, t):
         c.elbow[:, s] = 0.25 + up * (0.6 + 0.45 * np.sin(2 * np.pi * freq * t))
     c.torso_roll = (0.05 * up * (1 if side == 1 else -1)).astype(np.float32)
     c.head_yaw = (0.2 * up * (1 if side == 0 else -1)).astype(np.float32)
-    return c, {"side": "both hands" if both else ("their left hand" if side == 0 else "their right hand")}
+    return c, {
+        "side": "both hands" if both else ("their left hand" if side == 0 else "their right hand")
+    }
 
 
 def _kick(rng, t):
@@ -434,7 +459,10 @@ def _kick(rng, t):
     height = rng.uniform(0.35, 0.85)
     period = (t[-1] - 0.4) / kicks
     swing = rng.uniform(0.2, 0.35)  # seconds up, and down again: a kick is fast
-    env = sum(_pulse(t, 0.3 + k * period + rng.uniform(0, 0.3), swing, 0.05, swing * 1.3) for k in range(kicks))
+    env = sum(
+        _pulse(t, 0.3 + k * period + rng.uniform(0, 0.3), swing, 0.05, swing * 1.3)
+        for k in range(kicks)
+    )
     reach = 0.35 + 0.5 * height
     c.ankles[:, side] += env[:, None] * (reach * forward) + np.outer(env * height, [0, 1, 0])
     stance = 1 - side
@@ -513,13 +541,15 @@ def _arm_circles(rng, t):
     radius = rng.uniform(0.25, 0.55)
     freq = rng.uniform(0.8, 1.8) * rng.choice([-1, 1])
     up = _pulse(t, 0.2, 0.5, t[-1] - 1.2, 0.5)
-    for s in ([0, 1] if both else [side]):
+    for s in [0, 1] if both else [side]:
         ang = 2 * np.pi * freq * t
         c.arm_abduction[:, s] = 0.12 + up * (1.45 + radius * np.sin(ang))
         c.arm_swing[:, s] = 0.05 + up * radius * np.cos(ang)
         c.elbow[:, s] = 0.25 - 0.2 * up
-    return c, {"side": "both arms" if both else ("their left arm" if side == 0 else "their right arm"),
-               "direction": "forward" if freq > 0 else "backward"}
+    return c, {
+        "side": "both arms" if both else ("their left arm" if side == 0 else "their right arm"),
+        "direction": "forward" if freq > 0 else "backward",
+    }
 
 
 def _bend(rng, t):
@@ -530,7 +560,9 @@ def _bend(rng, t):
     reps = int(rng.integers(1, 4))
     amount = rng.uniform(0.8, 1.4)
     period = (t[-1] - 0.4) / reps
-    env = sum(_pulse(t, 0.2 + r * period, 0.4 * period, 0.15 * period, 0.4 * period) for r in range(reps))
+    env = sum(
+        _pulse(t, 0.2 + r * period, 0.4 * period, 0.15 * period, 0.4 * period) for r in range(reps)
+    )
     c.torso_pitch = (0.05 + amount * env).astype(np.float32)
     c.pelvis -= (0.12 * env)[:, None] * forward
     c.pelvis[:, 1] -= 0.03 * env
@@ -581,7 +613,9 @@ def _lunge(rng, t):
     reps = int(rng.integers(1, 3))
     length = rng.uniform(0.5, 0.75)
     period = (t[-1] - 0.4) / reps
-    env = sum(_pulse(t, 0.2 + r * period, 0.35 * period, 0.2 * period, 0.35 * period) for r in range(reps))
+    env = sum(
+        _pulse(t, 0.2 + r * period, 0.35 * period, 0.2 * period, 0.35 * period) for r in range(reps)
+    )
     step = _smoothstep(np.clip(env * 1.6, 0, 1))
     c.ankles[:, side] += (length * step)[:, None] * forward
     lift = np.clip(env * 1.6, 0, 1)
@@ -590,7 +624,9 @@ def _lunge(rng, t):
     c.pelvis[:, 1] -= 0.3 * env
     back = 1 - side
     c.foot_pitch[:, back] = 0.55 + 0.6 * env  # back heel rises, the toe stays on the floor
-    c.ankles[:, back, 1] = ANKLE_HEIGHT + float(L[10]) * (np.sin(c.foot_pitch[:, back]) - np.sin(0.55))
+    c.ankles[:, back, 1] = ANKLE_HEIGHT + float(L[10]) * (
+        np.sin(c.foot_pitch[:, back]) - np.sin(0.55)
+    )
     c.torso_pitch = (0.05 + 0.1 * env).astype(np.float32)
     return c, {"side": "left leg" if side == 0 else "right leg", "count": reps}
 
@@ -617,64 +653,196 @@ FAMILIES: dict[str, Callable] = {
 # Captions (word -> lemma/POS for the template vocabulary, HumanML3D token style).
 
 _LEXICON = {
-    "a": "a/DET", "the": "the/DET", "person": "person/NOUN", "man": "man/NOUN", "woman": "woman/NOUN",
-    "someone": "someone/PRON", "they": "they/PRON", "their": "their/DET", "his": "his/DET", "her": "her/DET",
-    "walks": "walk/VERB", "runs": "run/VERB", "jogs": "jog/VERB", "jumps": "jump/VERB", "hops": "hop/VERB",
-    "squats": "squat/VERB", "down": "down/ADV", "waves": "wave/VERB", "kicks": "kick/VERB",
-    "punches": "punch/VERB", "turns": "turn/VERB", "around": "around/ADV", "sits": "sit/VERB",
-    "circles": "circle/VERB", "bends": "bend/VERB", "over": "over/ADV", "steps": "step/VERB",
-    "sideways": "sideways/ADV", "does": "do/VERB", "jumping": "jumping/ADJ", "jacks": "jack/NOUN",
-    "lunges": "lunge/VERB", "forward": "forward/ADV", "backward": "backward/ADV", "slowly": "slowly/ADV",
-    "quickly": "quickly/ADV", "fast": "fast/ADV", "at": "at/ADP", "normal": "normal/ADJ", "pace": "pace/NOUN",
-    "in": "in/ADP", "curve": "curve/NOUN", "to": "to/ADP", "left": "left/ADJ", "right": "right/ADJ",
-    "with": "with/ADP", "hand": "hand/NOUN", "hands": "hand/NOUN", "both": "both/DET", "leg": "leg/NOUN",
-    "arm": "arm/NOUN", "arms": "arm/NOUN", "place": "place/NOUN", "times": "time/NOUN", "once": "once/ADV",
-    "twice": "twice/ADV", "three": "three/NUM", "four": "four/NUM", "deep": "deep/ADJ", "deeply": "deeply/ADV",
-    "and": "and/CCONJ", "stands": "stand/VERB", "up": "up/ADV", "again": "again/ADV", "degrees": "degree/NOUN",
-    "ninety": "ninety/NUM", "hundred": "hundred/NUM", "eighty": "eighty/NUM", "seventy": "seventy/NUM",
-    "sixty": "sixty/NUM", "full": "full/ADJ", "circle": "circle/NOUN", "half": "half/ADJ", "quarter": "quarter/NOUN",
-    "side": "side/NOUN", "step": "step/NOUN", "touches": "touch/VERB", "toes": "toe/NOUN", "reaches": "reach/VERB",
-    "floor": "floor/NOUN", "boxing": "boxing/NOUN", "air": "air/NOUN", "is": "be/AUX", "of": "of/ADP",
-    "kick": "kick/NOUN", "squat": "squat/NOUN", "rotates": "rotate/VERB", "body": "body/NOUN",
-    "lowers": "lower/VERB", "themselves": "themselves/PRON", "sitting": "sitting/NOUN", "position": "position/NOUN",
-    "greets": "greet/VERB", "by": "by/ADP", "waving": "wave/VERB", "moves": "move/VERB", "high": "high/ADJ",
-    "alternating": "alternate/VERB", "punching": "punch/VERB", "jogging": "jog/VERB", "lunge": "lunge/NOUN",
-    "front": "front/NOUN", "stretches": "stretch/VERB", "keeps": "keep/VERB", "legs": "leg/NOUN", "spreads": "spread/VERB",
+    "a": "a/DET",
+    "the": "the/DET",
+    "person": "person/NOUN",
+    "man": "man/NOUN",
+    "woman": "woman/NOUN",
+    "someone": "someone/PRON",
+    "they": "they/PRON",
+    "their": "their/DET",
+    "his": "his/DET",
+    "her": "her/DET",
+    "walks": "walk/VERB",
+    "runs": "run/VERB",
+    "jogs": "jog/VERB",
+    "jumps": "jump/VERB",
+    "hops": "hop/VERB",
+    "squats": "squat/VERB",
+    "down": "down/ADV",
+    "waves": "wave/VERB",
+    "kicks": "kick/VERB",
+    "punches": "punch/VERB",
+    "turns": "turn/VERB",
+    "around": "around/ADV",
+    "sits": "sit/VERB",
+    "circles": "circle/VERB",
+    "bends": "bend/VERB",
+    "over": "over/ADV",
+    "steps": "step/VERB",
+    "sideways": "sideways/ADV",
+    "does": "do/VERB",
+    "jumping": "jumping/ADJ",
+    "jacks": "jack/NOUN",
+    "lunges": "lunge/VERB",
+    "forward": "forward/ADV",
+    "backward": "backward/ADV",
+    "slowly": "slowly/ADV",
+    "quickly": "quickly/ADV",
+    "fast": "fast/ADV",
+    "at": "at/ADP",
+    "normal": "normal/ADJ",
+    "pace": "pace/NOUN",
+    "in": "in/ADP",
+    "curve": "curve/NOUN",
+    "to": "to/ADP",
+    "left": "left/ADJ",
+    "right": "right/ADJ",
+    "with": "with/ADP",
+    "hand": "hand/NOUN",
+    "hands": "hand/NOUN",
+    "both": "both/DET",
+    "leg": "leg/NOUN",
+    "arm": "arm/NOUN",
+    "arms": "arm/NOUN",
+    "place": "place/NOUN",
+    "times": "time/NOUN",
+    "once": "once/ADV",
+    "twice": "twice/ADV",
+    "three": "three/NUM",
+    "four": "four/NUM",
+    "deep": "deep/ADJ",
+    "deeply": "deeply/ADV",
+    "and": "and/CCONJ",
+    "stands": "stand/VERB",
+    "up": "up/ADV",
+    "again": "again/ADV",
+    "degrees": "degree/NOUN",
+    "ninety": "ninety/NUM",
+    "hundred": "hundred/NUM",
+    "eighty": "eighty/NUM",
+    "seventy": "seventy/NUM",
+    "sixty": "sixty/NUM",
+    "full": "full/ADJ",
+    "circle": "circle/NOUN",
+    "half": "half/ADJ",
+    "quarter": "quarter/NOUN",
+    "side": "side/NOUN",
+    "step": "step/NOUN",
+    "touches": "touch/VERB",
+    "toes": "toe/NOUN",
+    "reaches": "reach/VERB",
+    "floor": "floor/NOUN",
+    "boxing": "boxing/NOUN",
+    "air": "air/NOUN",
+    "is": "be/AUX",
+    "of": "of/ADP",
+    "kick": "kick/NOUN",
+    "squat": "squat/NOUN",
+    "rotates": "rotate/VERB",
+    "body": "body/NOUN",
+    "lowers": "lower/VERB",
+    "themselves": "themselves/PRON",
+    "sitting": "sitting/NOUN",
+    "position": "position/NOUN",
+    "greets": "greet/VERB",
+    "by": "by/ADP",
+    "waving": "wave/VERB",
+    "moves": "move/VERB",
+    "high": "high/ADJ",
+    "alternating": "alternate/VERB",
+    "punching": "punch/VERB",
+    "jogging": "jog/VERB",
+    "lunge": "lunge/NOUN",
+    "front": "front/NOUN",
+    "stretches": "stretch/VERB",
+    "keeps": "keep/VERB",
+    "legs": "leg/NOUN",
+    "spreads": "spread/VERB",
 }
 _COUNT = {1: "once", 2: "twice", 3: "three times", 4: "four times"}
-_ANGLE = {90: "ninety degrees", 180: "half a circle", 270: "two hundred seventy degrees", 360: "a full circle"}
+_ANGLE = {
+    90: "ninety degrees",
+    180: "half a circle",
+    270: "two hundred seventy degrees",
+    360: "a full circle",
+}
 
 
 def _templates(family: str, p: dict) -> list[str]:
     who = ["a person", "a man", "someone", "a woman"]
     count = _COUNT.get(p.get("count", 1), "three times")
     out = {
-        "walk": [f"{{w}} walks {p.get('direction', 'forward')} {p.get('pace', '')}", f"{{w}} walks {p.get('pace', '')}",
-                 f"{{w}} is walking {p.get('direction', 'forward')}"],
-        "run": [f"{{w}} runs {p.get('direction', 'forward')} {p.get('pace', '')}", "{w} jogs forward quickly",
-                f"{{w}} runs {p.get('pace', '')}"],
-        "jump": [f"{{w}} jumps {p.get('direction', '')} {count}", f"{{w}} hops {p.get('direction', '')}",
-                 f"{{w}} jumps {count}"],
-        "squat": [f"{{w}} squats down {count}", f"{{w}} does a {p.get('depth', '')} squat", "{w} squats"],
-        "wave": [f"{{w}} waves with {p.get('side', 'their right hand')}", "{w} greets someone by waving",
-                 f"{{w}} waves {p.get('side', '').replace('their ', 'the ')}"],
-        "kick": [f"{{w}} kicks with the {p.get('side', 'right leg')}", f"{{w}} kicks forward {count}",
-                 f"{{w}} does a high kick with their {p.get('side', 'right leg')}"],
-        "punch": [f"{{w}} punches forward {p.get('pace', '')}", "{w} is boxing in the air",
-                  "{w} punches with alternating hands"],
-        "turn": [f"{{w}} turns around to the {p.get('direction', 'left')}", f"{{w}} turns {_ANGLE.get(p.get('angle', 180), 'around')}",
-                 f"{{w}} rotates their body to the {p.get('direction', 'left')}"],
-        "sit_down": ["{w} sits down" + (" and stands up again" if p.get("stand_up") else ""),
-                     "{w} lowers themselves to a sitting position", "{w} sits down"],
-        "arm_circles": [f"{{w}} circles {p.get('side', 'both arms')} {p.get('direction', 'forward')}",
-                        f"{{w}} circles {p.get('side', 'both arms').replace('their ', 'the ')}", "{w} moves their arms in a circle"],
-        "bend": [f"{{w}} bends over {p.get('depth', '')} {count}", "{w} bends forward and touches their toes",
-                 "{w} bends down"],
-        "side_step": [f"{{w}} steps sideways to the {p.get('direction', 'left')}", f"{{w}} side steps to the {p.get('direction', 'left')}",
-                      "{w} steps sideways"],
-        "jumping_jacks": ["{w} does jumping jacks", "{w} is doing jumping jacks", "{w} jumps and spreads their arms and legs"],
-        "lunge": [f"{{w}} lunges forward with the {p.get('side', 'left leg')}", f"{{w}} does a lunge {count}",
-                  "{w} lunges forward"],
+        "walk": [
+            f"{{w}} walks {p.get('direction', 'forward')} {p.get('pace', '')}",
+            f"{{w}} walks {p.get('pace', '')}",
+            f"{{w}} is walking {p.get('direction', 'forward')}",
+        ],
+        "run": [
+            f"{{w}} runs {p.get('direction', 'forward')} {p.get('pace', '')}",
+            "{w} jogs forward quickly",
+            f"{{w}} runs {p.get('pace', '')}",
+        ],
+        "jump": [
+            f"{{w}} jumps {p.get('direction', '')} {count}",
+            f"{{w}} hops {p.get('direction', '')}",
+            f"{{w}} jumps {count}",
+        ],
+        "squat": [
+            f"{{w}} squats down {count}",
+            f"{{w}} does a {p.get('depth', '')} squat",
+            "{w} squats",
+        ],
+        "wave": [
+            f"{{w}} waves with {p.get('side', 'their right hand')}",
+            "{w} greets someone by waving",
+            f"{{w}} waves {p.get('side', '').replace('their ', 'the ')}",
+        ],
+        "kick": [
+            f"{{w}} kicks with the {p.get('side', 'right leg')}",
+            f"{{w}} kicks forward {count}",
+            f"{{w}} does a high kick with their {p.get('side', 'right leg')}",
+        ],
+        "punch": [
+            f"{{w}} punches forward {p.get('pace', '')}",
+            "{w} is boxing in the air",
+            "{w} punches with alternating hands",
+        ],
+        "turn": [
+            f"{{w}} turns around to the {p.get('direction', 'left')}",
+            f"{{w}} turns {_ANGLE.get(p.get('angle', 180), 'around')}",
+            f"{{w}} rotates their body to the {p.get('direction', 'left')}",
+        ],
+        "sit_down": [
+            "{w} sits down" + (" and stands up again" if p.get("stand_up") else ""),
+            "{w} lowers themselves to a sitting position",
+            "{w} sits down",
+        ],
+        "arm_circles": [
+            f"{{w}} circles {p.get('side', 'both arms')} {p.get('direction', 'forward')}",
+            f"{{w}} circles {p.get('side', 'both arms').replace('their ', 'the ')}",
+            "{w} moves their arms in a circle",
+        ],
+        "bend": [
+            f"{{w}} bends over {p.get('depth', '')} {count}",
+            "{w} bends forward and touches their toes",
+            "{w} bends down",
+        ],
+        "side_step": [
+            f"{{w}} steps sideways to the {p.get('direction', 'left')}",
+            f"{{w}} side steps to the {p.get('direction', 'left')}",
+            "{w} steps sideways",
+        ],
+        "jumping_jacks": [
+            "{w} does jumping jacks",
+            "{w} is doing jumping jacks",
+            "{w} jumps and spreads their arms and legs",
+        ],
+        "lunge": [
+            f"{{w}} lunges forward with the {p.get('side', 'left leg')}",
+            f"{{w}} does a lunge {count}",
+            "{w} lunges forward",
+        ],
     }[family]
     return [" ".join(s.format(w=who[i % len(who)]).split()) for i, s in enumerate(out)]
 
@@ -726,11 +894,18 @@ def make_clip(seed: int, index: int, family: str | None = None) -> ToyClip:
     controls, caption_params = FAMILIES[family](rng, t)
     joints = np.asarray(build_poses({k: jnp.asarray(v) for k, v in controls.arrays().items()}))[:n]
     texts = _templates(family, caption_params)
-    return ToyClip(f"{index:06d}", family, joints, tuple(caption_for(s) for s in texts),
-                   {"family": family, "frames": n, **{k: v for k, v in caption_params.items()}})
+    return ToyClip(
+        f"{index:06d}",
+        family,
+        joints,
+        tuple(caption_for(s) for s in texts),
+        {"family": family, "frames": n, **{k: v for k, v in caption_params.items()}},
+    )
 
 
-def assign_splits(ids: Sequence[str], families: Sequence[str], seed: int, holdout: Sequence[str]) -> dict[str, list[str]]:
+def assign_splits(
+    ids: Sequence[str], families: Sequence[str], seed: int, holdout: Sequence[str]
+) -> dict[str, list[str]]:
     """80/5/15 train/val/test over clips of non-held-out families; held-out ones -> 'ood'."""
     rng = np.random.default_rng([seed, 7])
     inside = [i for i, f in zip(ids, families) if f not in holdout]
@@ -740,8 +915,8 @@ def assign_splits(ids: Sequence[str], families: Sequence[str], seed: int, holdou
     shuffled = [inside[i] for i in order]
     splits = {
         "train": sorted(shuffled[:n_train]),
-        "val": sorted(shuffled[n_train:n_train + n_val]),
-        "test": sorted(shuffled[n_train + n_val:]),
+        "val": sorted(shuffled[n_train : n_train + n_val]),
+        "test": sorted(shuffled[n_train + n_val :]),
         "ood": sorted(i for i, f in zip(ids, families) if f in holdout),
     }
     splits["train_val"] = sorted(splits["train"] + splits["val"])
@@ -763,7 +938,9 @@ def write_toy_dataset(
     if unknown:
         from bmocap_jax.errors import ConfigError
 
-        raise ConfigError(f"unknown held-out families {unknown}; families are {', '.join(FAMILIES)}")
+        raise ConfigError(
+            f"unknown held-out families {unknown}; families are {', '.join(FAMILIES)}"
+        )
     out = Path(out)
     ids, fams = [], []
     train_feats = {}
@@ -790,5 +967,5 @@ def write_toy_dataset(
         "frames": int(sum(train_feats[i].shape[0] for i in ids)),
         "mean_std_from": "train split",
     }
-    io.write_json(out / "toy.json", summary)
+    fileio.write_json(out / "toy.json", summary)
     return summary

@@ -1,36 +1,20 @@
-"""The text-motion matching evaluator of Guo et al. (2022) in Flax linen.
-
-Three networks, as in the official `text_mot_match` checkpoint:
-
-* `MovementConvEncoder`: normalised features without the 4 foot-contact dims (dim_pose - 4) ->
-  Conv1d(k4, s2, p1) -> Dropout 0.2 -> LeakyReLU 0.2 -> Conv1d(k4, s2, p1) -> Dropout ->
-  LeakyReLU -> Linear per step: T frames -> T/4 movement steps.
-* `MotionEncoderBiGRUCo`: Linear -> bidirectional GRU with a learned initial hidden state, run
-  over each sequence's own length (the backward direction starts at its last valid step) ->
-  [h_fwd, h_bwd] -> Linear -> LayerNorm(eps 1e-5) -> LeakyReLU 0.2 -> Linear.
-* `TextEncoderBiGRUCo`: word vectors + Linear(POS one-hot) -> Linear -> BiGRU (cap_lens) -> the
-  same output head.
-
-The GRU is written out with PyTorch's parameterisation and equations (gates stacked r | z | n):
-r = s(W_ir x + b_ir + W_hr h + b_hr), z = s(W_iz x + b_iz + W_hz h + b_hz),
-n = tanh(W_in x + b_in + r * (W_hn h + b_hn)), h' = (1 - z) * n + z * h,
-so converted weights reproduce the torch numbers. Padded steps leave the state unchanged, which
-is what packed sequences do. `MovementConvDecoder` (training only) is the auto-encoder partner
-of the movement encoder.
-
-Functional API: `embed_motions(params, features_norm, lengths)` and
-`embed_texts(params, word_vecs, pos_onehot, cap_lens)`, with the official sizes unless a model
-with other sizes is passed (`build_model(**sizes)`).
+"""The text-motion matching evaluator of Guo et al. (2022) in Flax linen: movement, motion and
+text encoders with PyTorch-parameterised GRUs (converted weights reproduce the torch numbers),
+the training-only movement decoder, and the functional `embed_motions` / `embed_texts`.
+Architecture details: docs/evaluation.md ("The evaluator").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from bmocap_jax.configs.evaluator import EvaluatorModelConfig
 
 Array = jax.Array
 
@@ -95,7 +79,9 @@ class BiGRU(nn.Module):
         h0 = self.param("hidden", nn.initializers.normal(1.0), (2, self.hidden))
         b = x.shape[0]
         lengths = jnp.asarray(lengths, jnp.int32)
-        fwd = GRUDirection(self.hidden, name="forward")(x, lengths, jnp.broadcast_to(h0[0], (b, self.hidden)))
+        fwd = GRUDirection(self.hidden, name="forward")(
+            x, lengths, jnp.broadcast_to(h0[0], (b, self.hidden))
+        )
         bwd = GRUDirection(self.hidden, reverse=True, name="backward")(
             x, lengths, jnp.broadcast_to(h0[1], (b, self.hidden))
         )
@@ -125,8 +111,15 @@ class MovementConvEncoder(nn.Module):
     def __call__(self, x: Array, deterministic: bool = True) -> Array:
         """(B, T, dim_pose - 4) -> (B, T // 4, latent)."""
         for i, width in enumerate((self.hidden, self.latent)):
-            x = nn.Conv(width, (4,), strides=(2,), padding=((1, 1),), kernel_init=xavier, bias_init=zeros,
-                        name=f"conv_{i}")(x)
+            x = nn.Conv(
+                width,
+                (4,),
+                strides=(2,),
+                padding=((1, 1),),
+                kernel_init=xavier,
+                bias_init=zeros,
+                name=f"conv_{i}",
+            )(x)
             x = nn.Dropout(self.dropout)(x, deterministic=deterministic)
             x = leaky(x)
         return nn.Dense(self.latent, kernel_init=xavier, bias_init=zeros, name="out_net")(x)
@@ -140,9 +133,13 @@ class MovementConvDecoder(nn.Module):
 
     @nn.compact
     def __call__(self, z: Array) -> Array:
-        x = nn.ConvTranspose(self.hidden, (4,), strides=(2,), padding="SAME", kernel_init=xavier, name="deconv_0")(z)
+        x = nn.ConvTranspose(
+            self.hidden, (4,), strides=(2,), padding="SAME", kernel_init=xavier, name="deconv_0"
+        )(z)
         x = leaky(x)
-        x = nn.ConvTranspose(self.out, (4,), strides=(2,), padding="SAME", kernel_init=xavier, name="deconv_1")(x)
+        x = nn.ConvTranspose(
+            self.out, (4,), strides=(2,), padding="SAME", kernel_init=xavier, name="deconv_1"
+        )(x)
         x = leaky(x)
         return nn.Dense(self.out, kernel_init=xavier, bias_init=zeros, name="out_net")(x)
 
@@ -167,14 +164,19 @@ class TextEncoderBiGRUCo(nn.Module):
     @nn.compact
     def __call__(self, word_vecs: Array, pos_onehot: Array, cap_lens: Array) -> Array:
         """word_vecs (B, L, dim_word), pos_onehot (B, L, 15), cap_lens (B,) -> (B, out)."""
-        pos = nn.Dense(self.dim_word, kernel_init=xavier, bias_init=zeros, name="pos_emb")(pos_onehot)
-        x = nn.Dense(self.hidden, kernel_init=xavier, bias_init=zeros, name="input_emb")(word_vecs + pos)
+        pos = nn.Dense(self.dim_word, kernel_init=xavier, bias_init=zeros, name="pos_emb")(
+            pos_onehot
+        )
+        x = nn.Dense(self.hidden, kernel_init=xavier, bias_init=zeros, name="input_emb")(
+            word_vecs + pos
+        )
         last = BiGRU(self.hidden, name="gru")(x, cap_lens)
         return OutputNet(self.hidden, self.out, name="output_net")(last)
 
 
 class TextMotionEvaluator(nn.Module):
-    """The three encoders together; params {'movement_encoder', 'motion_encoder', 'text_encoder'}."""
+    """The three encoders together: params {'movement_encoder', 'motion_encoder',
+    'text_encoder'}."""
 
     dim_pose: int = 263
     dim_word: int = 300
@@ -187,13 +189,20 @@ class TextMotionEvaluator(nn.Module):
     unit_length: int = 4
 
     def setup(self):
-        self.movement_encoder = MovementConvEncoder(self.dim_movement_enc_hidden, self.dim_movement_latent)
+        self.movement_encoder = MovementConvEncoder(
+            self.dim_movement_enc_hidden, self.dim_movement_latent
+        )
         self.motion_encoder = MotionEncoderBiGRUCo(self.dim_motion_hidden, self.dim_coemb_hidden)
-        self.text_encoder = TextEncoderBiGRUCo(self.dim_word, self.dim_text_hidden, self.dim_coemb_hidden)
+        self.text_encoder = TextEncoderBiGRUCo(
+            self.dim_word, self.dim_text_hidden, self.dim_coemb_hidden
+        )
 
     def movements(self, features_norm: Array, deterministic: bool = True) -> Array:
-        """(B, T, dim_pose) normalised -> (B, T // 4, latent); the last 4 (foot contact) dims are dropped."""
-        return self.movement_encoder(features_norm[..., : self.dim_pose - 4], deterministic=deterministic)
+        """(B, T, dim_pose) normalised -> (B, T // 4, latent); the last 4 (foot contact) dims are
+        dropped."""
+        return self.movement_encoder(
+            features_norm[..., : self.dim_pose - 4], deterministic=deterministic
+        )
 
     def embed_movements(self, movements: Array, lengths: Array) -> Array:
         """Motion embedding from movement features; lengths in frames (divided by unit_length)."""
@@ -206,7 +215,9 @@ class TextMotionEvaluator(nn.Module):
         return self.text_encoder(word_vecs, pos_onehot, cap_lens)
 
     def __call__(self, features_norm, lengths, word_vecs, pos_onehot, cap_lens):
-        return self.embed_motions(features_norm, lengths), self.embed_texts(word_vecs, pos_onehot, cap_lens)
+        return self.embed_motions(features_norm, lengths), self.embed_texts(
+            word_vecs, pos_onehot, cap_lens
+        )
 
 
 OFFICIAL = TextMotionEvaluator()
@@ -215,6 +226,11 @@ OFFICIAL = TextMotionEvaluator()
 def build_model(**sizes) -> TextMotionEvaluator:
     """A `TextMotionEvaluator` with the given sizes (official ones for the rest)."""
     return TextMotionEvaluator(**sizes)
+
+
+def model_from_config(cfg: EvaluatorModelConfig) -> TextMotionEvaluator:
+    """The `TextMotionEvaluator` of a model config (the sizes saved in an evaluator folder)."""
+    return TextMotionEvaluator(**dataclasses.asdict(cfg))
 
 
 def torch_like_init(module: nn.Module, key: Array, *args, **kwargs) -> dict:
@@ -252,8 +268,13 @@ def torch_like_init(module: nn.Module, key: Array, *args, **kwargs) -> dict:
 
 
 def _example_inputs(model: TextMotionEvaluator, frames: int = 16, words: int = 6) -> tuple:
-    return (jnp.zeros((1, frames, model.dim_pose)), jnp.array([frames]), jnp.zeros((1, words, model.dim_word)),
-            jnp.zeros((1, words, model.dim_pos_ohot)), jnp.array([words]))
+    return (
+        jnp.zeros((1, frames, model.dim_pose)),
+        jnp.array([frames]),
+        jnp.zeros((1, words, model.dim_word)),
+        jnp.zeros((1, words, model.dim_pos_ohot)),
+        jnp.array([words]),
+    )
 
 
 def param_shapes(model: TextMotionEvaluator) -> dict:
@@ -267,13 +288,25 @@ def init_params(model: TextMotionEvaluator, key: Array) -> dict:
 
 
 @functools.partial(jax.jit, static_argnames="model")
-def embed_motions(params: dict, features_norm: Array, lengths: Array, model: TextMotionEvaluator = OFFICIAL) -> Array:
-    """(B, T, dim_pose) normalised features (zero-padded after `lengths` frames) -> (B, dim_coemb)."""
-    return model.apply({"params": params}, features_norm, lengths, method=TextMotionEvaluator.embed_motions)
+def embed_motions(
+    params: dict, features_norm: Array, lengths: Array, model: TextMotionEvaluator = OFFICIAL
+) -> Array:
+    """(B, T, dim_pose) normalised features (zero-padded after `lengths` frames) ->
+    (B, dim_coemb)."""
+    return model.apply(
+        {"params": params}, features_norm, lengths, method=TextMotionEvaluator.embed_motions
+    )
 
 
 @functools.partial(jax.jit, static_argnames="model")
-def embed_texts(params: dict, word_vecs: Array, pos_onehot: Array, cap_lens: Array,
-                model: TextMotionEvaluator = OFFICIAL) -> Array:
+def embed_texts(
+    params: dict,
+    word_vecs: Array,
+    pos_onehot: Array,
+    cap_lens: Array,
+    model: TextMotionEvaluator = OFFICIAL,
+) -> Array:
     """(B, L, dim_word) word vectors, (B, L, 15) POS one-hot, (B,) lengths -> (B, dim_coemb)."""
-    return model.apply({"params": params}, word_vecs, pos_onehot, cap_lens, method=TextMotionEvaluator.embed_texts)
+    return model.apply(
+        {"params": params}, word_vecs, pos_onehot, cap_lens, method=TextMotionEvaluator.embed_texts
+    )

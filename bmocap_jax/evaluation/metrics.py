@@ -1,18 +1,6 @@
-"""Motion metrics of the paper and of the HumanML3D protocol (Guo et al., T2M-GPT).
-
-* `mpjpe`: mean per-joint position error in millimetres (inputs in metres).
-* `frechet_distance`, `fid`: Fréchet distance between Gaussians fitted to activations (host numpy
-  and scipy, as the reference: unbiased covariance, `scipy.linalg.sqrtm`, retry with 1e-6 on the
-  diagonals when the square root is not finite, small imaginary parts dropped).
-* `r_precision`, `mm_dist`: text-to-motion retrieval in batches of 32 (one matching text per
-  motion, 31 mismatched), Euclidean distances.
-* `diversity`, `multimodality`: mean distances between randomly paired embeddings.
-* `mean_ci`: mean and 95% half-width over repeated evaluations.
-* `codebook_utilization`, `perplexity`: how much of a VQ codebook is used.
-
-Everything random takes an explicit typed key. Distances follow the reference formula
-sqrt(max(0, |a|^2 + |b|^2 - 2 a.b)) (the clamp avoids the NaN the reference can produce for
-coincident points).
+"""Motion metrics of the paper and of the HumanML3D protocol (Guo et al., T2M-GPT): MPJPE, FID,
+R-precision, MM-Dist, Diversity, MultiModality, 95% intervals and codebook use. Randomness takes
+explicit typed keys; definitions and deviations from the reference: docs/evaluation.md ("Metrics").
 """
 
 from __future__ import annotations
@@ -32,7 +20,9 @@ Array = jax.Array
 
 
 @functools.partial(jax.jit, static_argnames="align")
-def mpjpe(pred_joints: Array, true_joints: Array, mask: Array | None = None, align: str | None = None) -> Array:
+def mpjpe(
+    pred_joints: Array, true_joints: Array, mask: Array | None = None, align: str | None = None
+) -> Array:
     """Mean per-joint position error in millimetres.
 
     pred_joints, true_joints: (..., T, J, 3) in metres; mask: (..., T) bool of valid frames
@@ -71,10 +61,22 @@ def activation_statistics(acts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def frechet_distance(mu1, sigma1, mu2, sigma2, eps: float = 1e-6) -> float:
     """|mu1 - mu2|^2 + tr(S1) + tr(S2) - 2 tr sqrt(S1 S2) between two Gaussians."""
-    mu1, mu2 = np.atleast_1d(np.asarray(mu1, np.float64)), np.atleast_1d(np.asarray(mu2, np.float64))
-    sigma1, sigma2 = np.atleast_2d(np.asarray(sigma1, np.float64)), np.atleast_2d(np.asarray(sigma2, np.float64))
-    if mu1.shape != mu2.shape or sigma1.shape != sigma2.shape or sigma1.shape != (mu1.size, mu1.size):
-        raise ValueError(f"shape mismatch: mu {mu1.shape}/{mu2.shape}, sigma {sigma1.shape}/{sigma2.shape}")
+    mu1, mu2 = (
+        np.atleast_1d(np.asarray(mu1, np.float64)),
+        np.atleast_1d(np.asarray(mu2, np.float64)),
+    )
+    sigma1, sigma2 = (
+        np.atleast_2d(np.asarray(sigma1, np.float64)),
+        np.atleast_2d(np.asarray(sigma2, np.float64)),
+    )
+    if (
+        mu1.shape != mu2.shape
+        or sigma1.shape != sigma2.shape
+        or sigma1.shape != (mu1.size, mu1.size)
+    ):
+        raise ValueError(
+            f"shape mismatch: mu {mu1.shape}/{mu2.shape}, sigma {sigma1.shape}/{sigma2.shape}"
+        )
     diff = mu1 - mu2
     covmean = scipy.linalg.sqrtm(sigma1 @ sigma2)
     if not np.isfinite(covmean).all():
@@ -82,7 +84,9 @@ def frechet_distance(mu1, sigma1, mu2, sigma2, eps: float = 1e-6) -> float:
         covmean = scipy.linalg.sqrtm((sigma1 + offset) @ (sigma2 + offset))
     if np.iscomplexobj(covmean):
         if not np.allclose(np.diagonal(covmean).imag, 0, atol=1e-3):
-            raise ValueError(f"imaginary component {np.max(np.abs(covmean.imag)):.3g} in sqrtm(S1 S2)")
+            raise ValueError(
+                f"imaginary component {np.max(np.abs(covmean.imag)):.3g} in sqrtm(S1 S2)"
+            )
         covmean = covmean.real
     return float(diff @ diff + np.trace(sigma1) + np.trace(sigma2) - 2.0 * np.trace(covmean))
 
@@ -108,7 +112,8 @@ def euclidean_distance_matrix(a: Array, b: Array) -> Array:
 
 @functools.partial(jax.jit, static_argnames=("top_k",))
 def _batch_hits(text: Array, motion: Array, top_k: int) -> Array:
-    """(nb, B, D) batches -> (top_k,) hit counts: row i hits at k when column i is among its k nearest."""
+    """(nb, B, D) batches -> (top_k,) hit counts: row i hits at k when column i is among its k
+    nearest."""
 
     def one(t, m):
         d = euclidean_distance_matrix(t, m)
@@ -129,7 +134,9 @@ def _batched(x: Array, batch_size: int, key: Array | None) -> Array:
     return x[: nb * batch_size].reshape(nb, batch_size, x.shape[-1])
 
 
-def r_precision(text_emb, motion_emb, batch_size: int = 32, top_k: int = 3, key: Array | None = None) -> np.ndarray:
+def r_precision(
+    text_emb, motion_emb, batch_size: int = 32, top_k: int = 3, key: Array | None = None
+) -> np.ndarray:
     """Top-1..Top-k retrieval accuracy of motions against their texts, as fractions (top_k,).
 
     Pairs (text_emb[i], motion_emb[i]) match. They are cut into batches of `batch_size` (in the
@@ -139,7 +146,10 @@ def r_precision(text_emb, motion_emb, batch_size: int = 32, top_k: int = 3, key:
     text_emb = jnp.asarray(text_emb, jnp.float32)
     motion_emb = jnp.asarray(motion_emb, jnp.float32)
     if text_emb.shape != motion_emb.shape or text_emb.ndim != 2:
-        raise ValueError(f"text and motion embeddings must be equal (N, D), got {text_emb.shape}, {motion_emb.shape}")
+        raise ValueError(
+            "text and motion embeddings must be equal (N, D), "
+            f"got {text_emb.shape}, {motion_emb.shape}"
+        )
     both = jnp.concatenate([text_emb, motion_emb], axis=1)
     batches = _batched(both, batch_size, key)
     d = text_emb.shape[1]
@@ -192,7 +202,9 @@ def multimodality(emb_per_text, n_pairs: int = 10, key: Array | None = None) -> 
         raise ValueError(f"emb_per_text must be (N_texts, R, D), got {emb.shape}")
     r = emb.shape[1]
     if r < n_pairs:
-        raise ValueError(f"multimodality with {n_pairs} pairs needs at least {n_pairs} samples per text, got {r}")
+        raise ValueError(
+            f"multimodality with {n_pairs} pairs needs at least {n_pairs} samples per text, got {r}"
+        )
     k1, k2 = jax.random.split(key)
     first = jax.random.choice(k1, r, (n_pairs,), replace=False)
     second = jax.random.choice(k2, r, (n_pairs,), replace=False)

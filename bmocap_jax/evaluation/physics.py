@@ -1,27 +1,6 @@
-"""Physical plausibility of joint motions (beyond the paper): foot skating, penetration, floating.
-
-Inputs are joints (B, T, 22, 3) in metres, Y up, with a boolean frame mask (B, T); the floor is the
-plane y = `floor` (HumanML3D puts each clip's lowest joint on y = 0, so 0 is the default). Joint
-positions are not the body surface: the ankle joint sits several centimetres above the sole, so
-"floating" is measured from the lowest joint of each frame and a `float_tolerance` can absorb the
-joint-to-skin offset.
-
-Foot joints are the four of the HumanML3D foot-contact features (left ankle, left toe, right
-ankle, right toe). A step t -> t+1 of a foot joint is a *contact step* by one of two rules:
-
-* ``contact="height"`` (default): the joint is below `height_threshold` (5 cm above the floor)
-  at both t and t+1;
-* ``contact="humanml3d"``: the HumanML3D rule used for the features' contact labels: the squared
-  displacement of the joint over the step is below 0.002 m^2 (about 4.5 cm per frame); height is
-  not used.
-
-A contact step *skates* when the joint's horizontal (XZ) speed exceeds `speed_threshold`
-(0.5 m/s by default, i.e. 2.5 cm per frame at 20 fps). Foot skating of a clip = skating contact
-steps / contact steps (0 when there is no contact step).
-
-Per-frame ground penetration = max(0, floor - lowest joint height); floating = max(0, lowest
-joint height - floor - float_tolerance); both are averaged over the valid frames of each clip.
-All functions are pure jnp and jit-compatible.
+"""Physical plausibility of joint motions (beyond the paper): foot skating, ground penetration,
+floating, for joints (B, T, 22, 3) in metres (Y up) with a frame mask; pure jnp, jit-compatible.
+Contact rules and thresholds: docs/evaluation.md ("Physical plausibility").
 """
 
 from __future__ import annotations
@@ -127,7 +106,8 @@ def physics_metrics(
     float_tolerance: float = 0.0,
     fps: float = topo.FPS,
 ) -> dict[str, Array]:
-    """All per-clip measures (B,) for joints (B, T, 22, 3) (a single clip (T, 22, 3) is accepted)."""
+    """All per-clip measures (B,) for joints (B, T, 22, 3) (a single clip (T, 22, 3) is
+    accepted)."""
     joints = jnp.asarray(joints, jnp.float32)
     if joints.ndim == 3:
         joints = joints[None]
@@ -143,6 +123,8 @@ def summarize(per_clip: dict[str, Array]) -> dict[str, float]:
     steps = per_clip.get("contact_steps")
     if steps is not None:
         total = jnp.sum(steps)
-        out["foot_skating_pooled"] = float(jnp.sum(per_clip["foot_skating"] * steps) / jnp.maximum(total, 1))
+        out["foot_skating_pooled"] = float(
+            jnp.sum(per_clip["foot_skating"] * steps) / jnp.maximum(total, 1)
+        )
         out["contact_steps"] = int(total)
     return out

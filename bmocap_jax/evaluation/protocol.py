@@ -1,21 +1,7 @@
-"""The HumanML3D text-to-motion evaluation loop: repeats, metrics, 95% intervals, a table.
-
-For each repeat r (20 by default), with key k_r = stream_key(seed, "eval", r):
-
-1. every item gets a random caption and crop (`data.text_motion.TextMotionEvalSource`, seeded by
-   (seed, r, item));
-2. the items are shuffled by k_r and cut into batches of 32, the last partial batch dropped;
-3. the evaluator embeds the captions, the ground-truth motions and the predicted motions;
-4. ground truth: R-precision Top-1/2/3, MM-Dist and Diversity; prediction: the same plus FID
-   against the ground-truth embeddings of the same batches, and MultiModality when several
-   samples per text are given.
-
-Each metric is then reported as mean, 95% half-width (1.96 std / sqrt(repeats), population std)
-and std over the repeats. Diversity uses 300 pairs (100 when there are at most 300 items; fewer
-than that only on tiny sets, where the count used is recorded), drawn with the same indices for
-ground truth and prediction (the reference draws them independently; sharing them makes a
-prediction equal to the ground truth score exactly the same); MultiModality uses 10 pairs.
-No file IO here: the CLI (`bmocap eval motions`) reads the folders.
+"""The HumanML3D text-to-motion evaluation protocol: repeats with random captions and crops,
+batches of 32, R-precision, FID, MM-Dist, Diversity and MultiModality with 95% intervals, and a
+Markdown table. No file IO (`stages.evaluator.evaluate_motions` reads the folders); the steps and
+the deliberate differences from the reference: docs/evaluation.md ("The evaluation protocol").
 """
 
 from __future__ import annotations
@@ -42,7 +28,7 @@ METRIC_ORDER = (
 
 
 class EmbeddingModel(Protocol):
-    """What the loop needs from an evaluator (`training.evaluator.Evaluator` provides it)."""
+    """What the loop needs from an evaluator (`evaluation.inference.Evaluator` provides it)."""
 
     vocab: tm.Vocabulary
     mean: np.ndarray | None
@@ -52,7 +38,7 @@ class EmbeddingModel(Protocol):
 
     def embed_text_ids(self, word_ids, pos_ids, sent_len) -> np.ndarray: ...
 
-    def embed_motion_batch(self, motion_norm, lengths) -> np.ndarray: ...
+    def embed_motion_batch_normalized(self, motion_norm, lengths) -> np.ndarray: ...
 
 
 def _diversity_pairs(n: int, wanted: int) -> int:
@@ -60,11 +46,13 @@ def _diversity_pairs(n: int, wanted: int) -> int:
     return times if n > times else n - 1
 
 
-def _embed_mm(evaluator: EmbeddingModel, samples: Sequence[np.ndarray], unit_length: int) -> np.ndarray:
+def _embed_mm(evaluator: EmbeddingModel, samples: Sequence[np.ndarray]) -> np.ndarray:
+    """Unnormalised samples of one text, each cut to max_motion_length -> embeddings (R, D)."""
     motions = [np.asarray(s, np.float32)[: evaluator.max_motion_length] for s in samples]
     t = evaluator.max_motion_length
     padded = np.stack([tm.normalize_pad(m, evaluator.mean, evaluator.std, t) for m in motions])
-    return evaluator.embed_motion_batch(padded, np.array([m.shape[0] for m in motions], np.int32))
+    lengths = np.array([m.shape[0] for m in motions], np.int32)
+    return evaluator.embed_motion_batch_normalized(padded, lengths)
 
 
 def evaluate(
@@ -101,19 +89,32 @@ def evaluate(
         for it in items:
             s = mm_samples.get(it.name, mm_samples.get(it.clip_id))
             if s is not None and len(s) >= mm_pairs:
-                mm_embs[it.name] = _embed_mm(evaluator, s, unit)
+                mm_embs[it.name] = _embed_mm(evaluator, s)
     values: dict[str, dict[str, list[float]]] = {"gt": {}, "pred": {}}
     div_pairs = _diversity_pairs(n_used, diversity_pairs)
     for r in tqdm(range(repeats), desc="eval repeats", disable=not progress):
         key = rngs.stream_key(seed, "eval", r)
         source = tm.TextMotionEvalSource(
-            items, features, evaluator.vocab, evaluator.mean, evaluator.std, seed=seed, repeat=r,
-            pred_features=pred_features, pred_window=pred_window, max_motion_length=evaluator.max_motion_length,
-            unit_length=unit, max_text_len=evaluator.max_text_len,
+            items,
+            features,
+            evaluator.vocab,
+            evaluator.mean,
+            evaluator.std,
+            seed=seed,
+            repeat=r,
+            pred_features=pred_features,
+            pred_window=pred_window,
+            max_motion_length=evaluator.max_motion_length,
+            unit_length=unit,
+            max_text_len=evaluator.max_text_len,
         )
         order = np.asarray(jax.random.permutation(jax.random.fold_in(key, 0), n))[:n_used]
-        text, gt, pred = _embed_repeat(evaluator, source, order, batch_size, pred_features is not None)
-        _record(values["gt"], _retrieval(text, gt, batch_size, div_pairs, jax.random.fold_in(key, 1)))
+        text, gt, pred = _embed_repeat(
+            evaluator, source, order, batch_size, pred_features is not None
+        )
+        _record(
+            values["gt"], _retrieval(text, gt, batch_size, div_pairs, jax.random.fold_in(key, 1))
+        )
         if pred_features is not None:
             row = _retrieval(text, pred, batch_size, div_pairs, jax.random.fold_in(key, 1))
             row["fid"] = metrics.fid(gt, pred)
@@ -124,34 +125,54 @@ def evaluate(
                 r_min = min(mm_embs[u].shape[0] for u in used)
                 stack = np.stack([mm_embs[u][:r_min] for u in used])
                 values["pred"].setdefault("multimodality", []).append(
-                    metrics.multimodality(stack, mm_pairs, jax.random.fold_in(key, 3)))
+                    metrics.multimodality(stack, mm_pairs, jax.random.fold_in(key, 3))
+                )
     out = {side: {k: summary(v) for k, v in vals.items()} for side, vals in values.items()}
     out["protocol"] = {
-        "repeats": repeats, "seed": seed, "batch_size": batch_size, "items": n, "items_per_repeat": n_used,
-        "diversity_pairs": div_pairs, "mm_pairs": mm_pairs,
+        "repeats": repeats,
+        "seed": seed,
+        "batch_size": batch_size,
+        "items": n,
+        "items_per_repeat": n_used,
+        "diversity_pairs": div_pairs,
+        "mm_pairs": mm_pairs,
         "pred_window": pred_window if pred_features is not None else None,
         "mm_texts": 0 if not mm_embs else len(mm_embs),
     }
     return out
 
 
-def _embed_repeat(evaluator: EmbeddingModel, source: tm.TextMotionEvalSource, order: np.ndarray, batch_size: int,
-                  with_pred: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Text, ground-truth and predicted embeddings of the items in `order`, one batch in memory at a time."""
+def _embed_repeat(
+    evaluator: EmbeddingModel,
+    source: tm.TextMotionEvalSource,
+    order: np.ndarray,
+    batch_size: int,
+    with_pred: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Text, ground-truth and predicted embeddings of the items in `order`, one batch in memory
+    at a time."""
     texts, gts, preds = [], [], []
     for start in range(0, len(order), batch_size):
         batch = tm.collate([source[int(i)] for i in order[start : start + batch_size]])
-        texts.append(evaluator.embed_text_ids(batch["word_ids"], batch["pos_ids"], batch["sent_len"]))
-        gts.append(evaluator.embed_motion_batch(batch["motion"], batch["length"]))
+        texts.append(
+            evaluator.embed_text_ids(batch["word_ids"], batch["pos_ids"], batch["sent_len"])
+        )
+        gts.append(evaluator.embed_motion_batch_normalized(batch["motion"], batch["length"]))
         if with_pred:
-            preds.append(evaluator.embed_motion_batch(batch["pred_motion"], batch["pred_length"]))
+            preds.append(
+                evaluator.embed_motion_batch_normalized(batch["pred_motion"], batch["pred_length"])
+            )
     return np.concatenate(texts), np.concatenate(gts), np.concatenate(preds) if with_pred else None
 
 
-def _retrieval(text: np.ndarray, motion: np.ndarray, batch_size: int, div_pairs: int, key) -> dict[str, float]:
+def _retrieval(
+    text: np.ndarray, motion: np.ndarray, batch_size: int, div_pairs: int, key
+) -> dict[str, float]:
     rp = metrics.r_precision(text, motion, batch_size, 3)
     return {
-        "r_precision_top1": float(rp[0]), "r_precision_top2": float(rp[1]), "r_precision_top3": float(rp[2]),
+        "r_precision_top1": float(rp[0]),
+        "r_precision_top2": float(rp[1]),
+        "r_precision_top3": float(rp[2]),
         "mm_dist": metrics.mm_dist(text, motion),
         "diversity": metrics.diversity(motion, div_pairs, key, small_n_pairs=div_pairs),
     }
@@ -190,7 +211,8 @@ def markdown_table(results: dict, digits: int = 3, pred_name: str = "Prediction"
     p = results.get("protocol", {})
     lines.append("")
     lines.append(
-        f"{p.get('repeats')} repeats (seed {p.get('seed')}), {p.get('items_per_repeat')} of {p.get('items')} items "
+        f"{p.get('repeats')} repeats (seed {p.get('seed')}), "
+        f"{p.get('items_per_repeat')} of {p.get('items')} items "
         f"per repeat in batches of {p.get('batch_size')}; mean ± 1.96·std/√repeats."
     )
     return "\n".join(lines) + "\n"

@@ -1,24 +1,6 @@
-"""HumanML3D 263-dim motion features: joints <-> features, as pure jnp.
-
-Layout per feature row t (J = 22 joints, see `FeatureLayout`):
-
-  root_rot_velocity [0:1]   half the yaw change t -> t+1 (radians); positive turns toward -X
-  root_linear_velocity [1:3] root XZ step t -> t+1 in the heading frame of t+1
-  root_height [3:4]         root y at t
-  ric [4:67]                joints 1..21, root XZ removed, rotated into the heading frame of t
-  rot6d [67:193]            local rotations of joints 1..21 as matrix columns 0 and 1
-  local_velocity [193:259]  all 22 joints' step t -> t+1 in the heading frame of t
-  foot_contact [259:263]    left ankle, left foot, right ankle, right foot
-
-T input frames give T-1 rows. Two modes:
-
-* ``"reference"`` (default) reproduces the released data, quirks included: the per-frame
-  heading uses the "shoulders minus hips" across vector, the arm chains are relative to the root
-  heading, heading 0 is forced to identity (so row 0 carries a yaw jump), and the yaw rate can
-  flip sign for one frame when the heading passes 180 degrees.
-* ``"corrected"`` uses hips plus shoulders everywhere, canonicalises the facing with the same
-  smoothed heading (so row 0 has no jump), keeps headings sign-continuous, and makes the arm
-  chains relative to spine3 (a true hierarchy). Use the same mode to encode and decode.
+"""HumanML3D 263-dim motion features: joints <-> features, as pure jnp, in a "reference" mode
+(the released data, quirks included) and a "corrected" one.
+Layout and modes: docs/representation.md#the-263-dim-features.
 """
 
 from __future__ import annotations
@@ -154,7 +136,9 @@ def per_frame_heading(global_joints: Array, mode: str, length: Array | int | Non
     return heading
 
 
-def canonicalize(joints: Array, mode: str = "reference", length: Array | int | None = None) -> Array:
+def canonicalize(
+    joints: Array, mode: str = "reference", length: Array | int | None = None
+) -> Array:
     """Uniform skeleton, floor at y=0, frame-0 root XZ at the origin, facing +Z at frame 0.
 
     Returns the "global positions" of the reference code, (T, J, 3).
@@ -196,7 +180,8 @@ def _encode_canonical(g: Array, mode: str, length) -> Array:
     ric = rot.qrot(r_rot[:, None], centred)[:, 1:].reshape(g.shape[0], -1)
     local_vel = rot.qrot(r_rot[:-1, None], g[1:] - g[:-1]).reshape(g.shape[0] - 1, -1)
     return jnp.concatenate(
-        [yaw_rate, root_step, root_y[:-1], ric[:-1], cont6d[:-1], local_vel, foot_contacts(g)], axis=-1
+        [yaw_rate, root_step, root_y[:-1], ric[:-1], cont6d[:-1], local_vel, foot_contacts(g)],
+        axis=-1,
     )
 
 
@@ -268,8 +253,12 @@ def decode_rotations(
     features = jnp.asarray(features, jnp.float32)
     heading, root = root_rotation_and_position(features)
     d6 = features[..., LAYOUT.rot6d].reshape(features.shape[:-1] + (topo.NUM_JOINTS - 1, 6))
-    mats = jnp.concatenate([rot.quat_to_matrix(heading)[..., None, :, :], rot.cont6d_to_matrix(d6)], axis=-3)
-    return kin.forward_kinematics_matrices(mats, root, offsets, topo.rotation_parents(mode == "corrected"))
+    mats = jnp.concatenate(
+        [rot.quat_to_matrix(heading)[..., None, :, :], rot.cont6d_to_matrix(d6)], axis=-3
+    )
+    return kin.forward_kinematics_matrices(
+        mats, root, offsets, topo.rotation_parents(mode == "corrected")
+    )
 
 
 def restore_dropped_frame(joints: Array, features: Array) -> Array:

@@ -36,7 +36,9 @@ class Normalizer:
         mean = jnp.asarray(mean, jnp.float32)
         std = jnp.asarray(std, jnp.float32)
         if mean.shape != std.shape or mean.ndim != 1:
-            raise ValueError(f"mean and std must be equal 1-D shapes, got {mean.shape} and {std.shape}")
+            raise ValueError(
+                f"mean and std must be equal 1-D shapes, got {mean.shape} and {std.shape}"
+            )
         return cls(mean, std)
 
     @classmethod
@@ -58,7 +60,9 @@ class Normalizer:
         return h.hexdigest()[:16]
 
 
-def group_averaged_stats(features: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def group_averaged_stats(
+    features: np.ndarray, mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean per dimension and std averaged within each feature group, as HumanML3D computes
     Mean.npy/Std.npy. features (N, D) or (B, T, D) with an optional boolean mask (B, T)."""
     x = np.asarray(features, np.float64)

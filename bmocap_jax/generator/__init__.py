@@ -1,1 +1,2 @@
-"""The text-to-motion generator: T2M-GPT's transformer (gpt.py) and batched sampling (sampling.py)."""
+"""The text-to-motion generator: T2M-GPT's transformer (gpt.py) and batched sampling
+(sampling.py)."""

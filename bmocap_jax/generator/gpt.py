@@ -1,30 +1,7 @@
-"""T2M-GPT's text-to-motion transformer (`Text2Motion_Transformer`) in Flax linen.
-
-The published architecture, exactly:
-
-- position 0 is the text slot: `cond_emb` Linear(clip_dim -> E) of the (B, clip_dim) CLIP feature;
-  positions 1..L are `tok_emb` Embedding(K + 2, E) of the codes (END = K, PAD = K + 1);
-- the fixed interleaved sinusoid (block_size, E) is added (even channels sin(p w_i), odd
-  channels cos(p w_i), w_i = exp(-2i ln(10000) / E)). It is a constant here, not a parameter;
-  T2M-GPT's learned `pos_embedding` table is never used by its forward and is dropped (the
-  converter accepts it and records that it was dropped);
-- `num_layers` pre-LN blocks in `trans_base`, then `num_layers` more in `trans_head` (2 x
-  num_layers in all); each block is x + Attn(LN1 x), then x + MLP(LN2 x), LayerNorm eps 1e-5;
-- attention: separate `key`, `query`, `value` and `proj` Linear(E, E) with bias, n_head heads,
-  scores / sqrt(head_dim), a full causal mask (the text slot attends only to itself);
-- MLP: Linear(E, fc_rate E) -> exact (erf) GELU -> Linear(fc_rate E, E) -> dropout;
-- dropout (attention, residual, MLP) with rate `dropout`, inactive when `deterministic`;
-- `ln_f`, then the bias-free `head` Linear(E -> K + 1): logits (B, L + 1, K + 1), no PAD logit.
-
-Parameter names mirror the torch state dict, so the map is one to one: `trans_base.tok_emb.weight`
--> trans_base/tok_emb/embedding, `trans_base.blocks.0.attn.key.weight` ->
-trans_base/blocks_0/attn/key/kernel (transposed), `trans_base.blocks.0.mlp.2.bias` ->
-trans_base/blocks_0/mlp_2/bias, `trans_head.ln_f.weight` -> trans_head/ln_f/scale,
-`trans_head.head.weight` -> trans_head/head/kernel (transposed). Initialisation is T2M-GPT's:
-N(0, 0.02) for Linear and Embedding weights, zero biases, LayerNorm scale 1 / bias 0.
-
-Incremental decoding (`step`) carries an explicit key/value cache (a pytree, no mutable Flax
-collection); its logits equal the full forward's at the same position.
+"""T2M-GPT's text-to-motion transformer (`Text2Motion_Transformer`) in Flax linen: exactly the
+published architecture, parameter names that mirror the torch state dict, and incremental
+decoding with an explicit key/value cache.
+See docs/interop.md#the-generator-t2m-gpts-transformer-in-flax.
 """
 
 from __future__ import annotations
@@ -81,9 +58,13 @@ class GPTConfig:
 # T2M-GPT's README command for HumanML3D (228,415,488 torch parameters, 314 state-dict entries).
 T2MGPT_README = GPTConfig()
 # The Text2Motion_Transformer constructor defaults (for reference; not the released model).
-T2MGPT_CTOR_DEFAULTS = GPTConfig(num_codes=1024, embed_dim=512, block_size=16, num_layers=2, n_head=8)
+T2MGPT_CTOR_DEFAULTS = GPTConfig(
+    num_codes=1024, embed_dim=512, block_size=16, num_layers=2, n_head=8
+)
 # A tiny configuration for tests.
-TINY = GPTConfig(num_codes=32, embed_dim=32, clip_dim=16, block_size=11, num_layers=1, n_head=4, fc_rate=2)
+TINY = GPTConfig(
+    num_codes=32, embed_dim=32, clip_dim=16, block_size=11, num_layers=1, n_head=4, fc_rate=2
+)
 
 
 def sinusoid_table(block_size: int, embed_dim: int) -> np.ndarray:
@@ -97,7 +78,9 @@ def sinusoid_table(block_size: int, embed_dim: int) -> np.ndarray:
 
 
 def _dense(features: int, name: str | None = None, use_bias: bool = True) -> nn.Dense:
-    return nn.Dense(features, use_bias=use_bias, kernel_init=_init, bias_init=nn.initializers.zeros, name=name)
+    return nn.Dense(
+        features, use_bias=use_bias, kernel_init=_init, bias_init=nn.initializers.zeros, name=name
+    )
 
 
 def _layer_norm(name: str | None = None) -> nn.LayerNorm:
@@ -126,8 +109,12 @@ class CausalSelfAttention(nn.Module):
             keys, values = k, v
             mask = jnp.tril(jnp.ones((t, t), bool))
         else:
-            keys = jax.lax.dynamic_update_slice(cache[0], k.astype(cache[0].dtype), (0, position, 0, 0))
-            values = jax.lax.dynamic_update_slice(cache[1], v.astype(cache[1].dtype), (0, position, 0, 0))
+            keys = jax.lax.dynamic_update_slice(
+                cache[0], k.astype(cache[0].dtype), (0, position, 0, 0)
+            )
+            values = jax.lax.dynamic_update_slice(
+                cache[1], v.astype(cache[1].dtype), (0, position, 0, 0)
+            )
             cache = (keys, values)
             mask = (jnp.arange(keys.shape[1]) <= position)[None, :]
         att = jnp.einsum("bqhd,bkhd->bhqk", q, keys) * (1.0 / math.sqrt(d))
@@ -153,14 +140,18 @@ class Block(nn.Module):
             _layer_norm("ln1")(x), deterministic, cache, position)
         x = x + a
         m = _dense(self.fc_rate * self.embed_dim, "mlp_0")(_layer_norm("ln2")(x))
-        m = _dense(self.embed_dim, "mlp_2")(nn.gelu(m, approximate=False))  # torch nn.GELU(): exact erf
+        m = _dense(self.embed_dim, "mlp_2")(
+            nn.gelu(m, approximate=False)
+        )  # torch nn.GELU(): exact erf
         x = x + nn.Dropout(self.dropout)(m, deterministic=deterministic)
         return x, cache
 
 
 def _blocks(module: nn.Module, n: int) -> list[Block]:
     """Blocks assigned in setup as `self.blocks`: Flax names them blocks_0, blocks_1, ..."""
-    return [Block(module.embed_dim, module.n_head, module.fc_rate, module.dropout) for _ in range(n)]
+    return [
+        Block(module.embed_dim, module.n_head, module.fc_rate, module.dropout) for _ in range(n)
+    ]
 
 
 class CrossCondTransBase(nn.Module):
@@ -180,8 +171,12 @@ class CrossCondTransBase(nn.Module):
 
     def __call__(self, clip: Array, idx: Array, deterministic: bool = True) -> Array:
         cond = self.cond_emb(clip)[:, None, :]
-        x = jnp.concatenate([cond, self.tok_emb(idx).astype(cond.dtype)], axis=1)  # idx may be empty
-        x = x + jnp.asarray(sinusoid_table(self.block_size, self.embed_dim))[: x.shape[1]].astype(x.dtype)
+        x = jnp.concatenate(
+            [cond, self.tok_emb(idx).astype(cond.dtype)], axis=1
+        )  # idx may be empty
+        x = x + jnp.asarray(sinusoid_table(self.block_size, self.embed_dim))[: x.shape[1]].astype(
+            x.dtype
+        )
         for block in self.blocks:
             x, _ = block(x, deterministic)
         return x
@@ -242,14 +237,25 @@ class Text2MotionTransformer(nn.Module):
     dropout: float = 0.1
 
     def setup(self):
-        self.trans_base = CrossCondTransBase(self.num_codes, self.embed_dim, self.clip_dim, self.block_size,
-                                             self.num_layers, self.n_head, self.fc_rate, self.dropout)
-        self.trans_head = CrossCondTransHead(self.num_codes, self.embed_dim, self.num_layers, self.n_head,
-                                             self.fc_rate, self.dropout)
+        self.trans_base = CrossCondTransBase(
+            self.num_codes,
+            self.embed_dim,
+            self.clip_dim,
+            self.block_size,
+            self.num_layers,
+            self.n_head,
+            self.fc_rate,
+            self.dropout,
+        )
+        self.trans_head = CrossCondTransHead(
+            self.num_codes, self.embed_dim, self.num_layers, self.n_head, self.fc_rate, self.dropout
+        )
 
     def __call__(self, clip: Array, idx: Array, deterministic: bool = True) -> Array:
         if idx.shape[1] > self.block_size - 1:
-            raise ValueError(f"at most block_size - 1 = {self.block_size - 1} tokens, got {idx.shape[1]}")
+            raise ValueError(
+                f"at most block_size - 1 = {self.block_size - 1} tokens, got {idx.shape[1]}"
+            )
         return self.trans_head(self.trans_base(clip, idx, deterministic), deterministic)
 
     def step(self, token: Array, clip: Array, position: Array, cache: dict):
@@ -263,15 +269,13 @@ def build_model(cfg: GPTConfig) -> Text2MotionTransformer:
     return Text2MotionTransformer(**dataclasses.asdict(cfg.validate()))
 
 
-def config_of(model: Text2MotionTransformer) -> GPTConfig:
-    return GPTConfig(**{f.name: getattr(model, f.name) for f in dataclasses.fields(GPTConfig)})
-
-
 def init_cache(model: Text2MotionTransformer, batch: int, dtype=jnp.float32) -> dict:
     """Zero key/value caches: per block a pair (B, block_size, n_head, head_dim)."""
     d = model.embed_dim // model.n_head
     shape = (batch, model.block_size, model.n_head, d)
-    pairs = lambda: [(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype)) for _ in range(model.num_layers)]  # noqa: E731
+    pairs = lambda: [
+        (jnp.zeros(shape, dtype), jnp.zeros(shape, dtype)) for _ in range(model.num_layers)
+    ]  # noqa: E731
     return {"trans_base": pairs(), "trans_head": pairs()}
 
 

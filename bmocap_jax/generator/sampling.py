@@ -1,19 +1,6 @@
-"""Batched autoregressive sampling with a per-row done mask (one compiled loop, no Python break).
-
-T2M-GPT's `Text2Motion_Transformer.sample` runs one sequence at a time: at step k it forwards the
-tokens so far (none at k = 0: the text slot alone), picks from the last position's logits
-(greedy argmax, or the full categorical distribution: no top-k, no temperature), stops when the
-pick is END (END is not appended), and keeps at most block_size - 1 = 50 tokens (200 frames).
-Here the same rule runs for a whole batch inside one `jax.lax.while_loop`: a row that has
-picked END is done (its later picks are ignored and its slots stay `pad_token`), and the loop
-ends when every row is done or `max_tokens` picks were made. Categorical picks at step k use
-`fold_in(key, k)`, so a row's draws depend only on the key and the step.
-
-END as the very first pick: T2M-GPT's own sampler raises, and its evaluators then use the
-single token 1. The choice is explicit (`empty`):
-  'substitute' (default): such a row becomes [empty_token] (1), length 1, as the evaluators do;
-  'keep': the row stays empty, length 0;
-  'raise': `check_empty` raises ValueError (done outside jit by the callers).
+"""Batched autoregressive sampling with a per-row done mask (one compiled loop, no Python break):
+T2M-GPT's one-sequence sampling rule for a whole batch, with an explicit choice for END as the
+first pick. See docs/interop.md#generating-with-the-transformer.
 """
 
 from __future__ import annotations
@@ -44,7 +31,9 @@ def pick(logits: Array, key: Array | None, position: Array, greedy: bool) -> Arr
         return jnp.argmax(logits, axis=-1).astype(jnp.int32)
     if key is None:
         raise ValueError("categorical sampling needs a PRNG key (pass key=jax.random.key(...))")
-    return jax.random.categorical(jax.random.fold_in(key, position), logits.astype(jnp.float32), axis=-1).astype(jnp.int32)
+    return jax.random.categorical(
+        jax.random.fold_in(key, position), logits.astype(jnp.float32), axis=-1
+    ).astype(jnp.int32)
 
 
 def sample(
@@ -92,7 +81,14 @@ def sample(
         write = jnp.logical_and(~done, ~stop)
         column = jnp.where(write, token, pad_token)
         tokens = jax.lax.dynamic_update_slice(tokens, column[:, None], (0, position))
-        return state, position + 1, token, jnp.logical_or(done, stop), tokens, lengths + write.astype(jnp.int32)
+        return (
+            state,
+            position + 1,
+            token,
+            jnp.logical_or(done, stop),
+            tokens,
+            lengths + write.astype(jnp.int32),
+        )
 
     _, _, _, _, tokens, lengths = jax.lax.while_loop(cond, body, init)
     if empty == "substitute":
@@ -107,8 +103,10 @@ def check_empty(lengths, empty: str) -> None:
     if empty == "raise":
         rows = np.flatnonzero(np.asarray(lengths) == 0)
         if rows.size:
-            raise ValueError(f"END was the first pick for rows {rows.tolist()} (T2M-GPT raises here; "
-                             "empty='substitute' uses the single token 1 as its evaluators do)")
+            raise ValueError(
+                f"END was the first pick for rows {rows.tolist()} (T2M-GPT raises here; "
+                "empty='substitute' uses the single token 1 as its evaluators do)"
+            )
 
 
 def transformer_step_fn(model, params: dict, clip: Array) -> StepFn:
@@ -137,5 +135,15 @@ def sample_transformer(
     """
     step = transformer_step_fn(model, params, clip)
     cache = gpt.init_cache(model, clip.shape[0], jnp.float32)
-    return sample(step, cache, clip.shape[0], max_tokens=model.block_size - 1, end_token=model.num_codes,
-                  pad_token=model.num_codes + 1, key=key, greedy=greedy, empty=empty, empty_token=empty_token)
+    return sample(
+        step,
+        cache,
+        clip.shape[0],
+        max_tokens=model.block_size - 1,
+        end_token=model.num_codes,
+        pad_token=model.num_codes + 1,
+        key=key,
+        greedy=greedy,
+        empty=empty,
+        empty_token=empty_token,
+    )

@@ -1,38 +1,35 @@
-"""Official T2M evaluator weights (finest.tar) -> Flax params, and the torch-free evaluator format.
-
-The official checkpoint `checkpoints/t2m/text_mot_match/model/finest.tar` holds the state dicts
-`movement_encoder`, `motion_encoder` and `text_encoder` (plus optimiser states, `epoch`, `iter`).
-`convert_state_dicts` maps them to `bmocap_jax.evaluation.evaluator.TextMotionEvaluator` params in
-pure numpy (Conv1d (out, in, k) -> kernel (k, in, out); Linear (out, in) -> kernel (in, out); GRU
-`weight_ih_l0` (3H, in) -> w_ih (in, 3H) with the gate order r | z | n kept; `hidden` (2, 1, H) ->
-(2, H)). Sizes are read from the tensors, then every name and shape is checked.
-
-An evaluator folder (what `save_evaluator` writes, for converted and for trained evaluators)::
-
-    evaluator.json          format, version, model sizes, text settings, provenance
-    params.safetensors      the three encoders' params ("text_encoder/gru/forward/w_ih", ...)
-    text.safetensors        word_vectors (V, dim_word): GloVe rows or the learned embedding
-    vocab.json              the V words, in row order
-    normalizer.safetensors  mean, std (D,) applied to features before the evaluator (optional)
-
-Reading it needs neither torch nor pickle.
+"""The text-motion evaluator's weights: official finest.tar -> Flax params, the torch-free
+evaluator folder (`save_evaluator` / `read_evaluator`) and `load_evaluator`, which gives the one
+`evaluation.inference.Evaluator` for converted and trained evaluators alike. Conversion rules and
+the folder layout: docs/evaluation.md ("Official weights").
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from collections.abc import Mapping
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from bmocap_jax import fileio
 from bmocap_jax.configs.evaluator import EvaluatorModelConfig, model_config_from_dict
-from bmocap_jax.data import io
-from bmocap_jax.data.text_motion import Vocabulary, load_glove
+from bmocap_jax.data.text_motion import MAX_MOTION_LENGTH, MAX_TEXT_LEN, Vocabulary, load_glove
 from bmocap_jax.errors import DataError
-from bmocap_jax.interop.torch_checkpoint import check_state_dict, load_torch_file, to_numpy_tree
+from bmocap_jax.evaluation.evaluator import model_from_config
+from bmocap_jax.evaluation.inference import Evaluator
+from bmocap_jax.interop.torch_checkpoint import (
+    check_state_dict,
+    file_sha256,
+    flatten,
+    load_meta_stats,
+    load_torch_file,
+    to_numpy_tree,
+    unflatten,
+)
 
 FORMAT = "bmocap-text-motion-evaluator"
 VERSION = 1
@@ -61,28 +58,48 @@ def _head_shapes(h: int, out: int) -> dict[str, tuple[int, ...]]:
     }
 
 
-def expected_shapes(cfg: EvaluatorModelConfig = EvaluatorModelConfig()) -> dict[str, dict[str, tuple[int, ...]]]:
+OFFICIAL_SIZES = EvaluatorModelConfig()
+
+
+def expected_shapes(
+    cfg: EvaluatorModelConfig = OFFICIAL_SIZES,
+) -> dict[str, dict[str, tuple[int, ...]]]:
     """Official state-dict names -> shapes for each of the three networks."""
     mov_in, mh, ml = cfg.dim_pose - 4, cfg.dim_movement_enc_hidden, cfg.dim_movement_latent
     movement = {
-        "main.0.weight": (mh, mov_in, 4), "main.0.bias": (mh,),
-        "main.3.weight": (ml, mh, 4), "main.3.bias": (ml,),
-        "out_net.weight": (ml, ml), "out_net.bias": (ml,),
+        "main.0.weight": (mh, mov_in, 4),
+        "main.0.bias": (mh,),
+        "main.3.weight": (ml, mh, 4),
+        "main.3.bias": (ml,),
+        "out_net.weight": (ml, ml),
+        "out_net.bias": (ml,),
     }
     h = cfg.dim_motion_hidden
-    motion = {"input_emb.weight": (h, ml), "input_emb.bias": (h,), "hidden": (2, 1, h),
-              **_gru_shapes("gru", h, h), **_head_shapes(h, cfg.dim_coemb_hidden)}
+    motion = {
+        "input_emb.weight": (h, ml),
+        "input_emb.bias": (h,),
+        "hidden": (2, 1, h),
+        **_gru_shapes("gru", h, h),
+        **_head_shapes(h, cfg.dim_coemb_hidden),
+    }
     t = cfg.dim_text_hidden
-    text = {"pos_emb.weight": (cfg.dim_word, cfg.dim_pos_ohot), "pos_emb.bias": (cfg.dim_word,),
-            "input_emb.weight": (t, cfg.dim_word), "input_emb.bias": (t,), "hidden": (2, 1, t),
-            **_gru_shapes("gru", t, t), **_head_shapes(t, cfg.dim_coemb_hidden)}
+    text = {
+        "pos_emb.weight": (cfg.dim_word, cfg.dim_pos_ohot),
+        "pos_emb.bias": (cfg.dim_word,),
+        "input_emb.weight": (t, cfg.dim_word),
+        "input_emb.bias": (t,),
+        "hidden": (2, 1, t),
+        **_gru_shapes("gru", t, t),
+        **_head_shapes(t, cfg.dim_coemb_hidden),
+    }
     return {"movement_encoder": movement, "motion_encoder": motion, "text_encoder": text}
 
 
 def infer_model_config(
     states: Mapping[str, Mapping[str, np.ndarray]], where: str = "checkpoint"
 ) -> EvaluatorModelConfig:
-    """Sizes read from the tensors (falls back to a full name/shape report when names are missing)."""
+    """Sizes read from the tensors (falls back to a full name/shape report when names are
+    missing)."""
     try:
         mov, mot, txt = (states[k] for k in STATE_KEYS)
         cfg = EvaluatorModelConfig(
@@ -99,7 +116,9 @@ def infer_model_config(
         shapes = expected_shapes()
         for key in STATE_KEYS:
             if key not in states:
-                raise DataError(f"{where}: no {key!r} state dict (found {sorted(states)})") from None
+                raise DataError(
+                    f"{where}: no {key!r} state dict (found {sorted(states)})"
+                ) from None
             check_state_dict(dict(states[key]), shapes[key], f"{where} [{key}]")
         raise
     return cfg
@@ -110,8 +129,10 @@ def infer_model_config(
 
 
 def _linear(sd, name) -> dict:
-    return {"kernel": np.asarray(sd[f"{name}.weight"], np.float32).T.copy(),
-            "bias": np.asarray(sd[f"{name}.bias"], np.float32).copy()}
+    return {
+        "kernel": np.asarray(sd[f"{name}.weight"], np.float32).T.copy(),
+        "bias": np.asarray(sd[f"{name}.bias"], np.float32).copy(),
+    }
 
 
 def _gru(sd, prefix: str) -> dict:
@@ -129,33 +150,48 @@ def _gru(sd, prefix: str) -> dict:
 def _head(sd) -> dict:
     return {
         "linear_0": _linear(sd, "output_net.0"),
-        "norm": {"scale": np.asarray(sd["output_net.1.weight"], np.float32).copy(),
-                 "bias": np.asarray(sd["output_net.1.bias"], np.float32).copy()},
+        "norm": {
+            "scale": np.asarray(sd["output_net.1.weight"], np.float32).copy(),
+            "bias": np.asarray(sd["output_net.1.bias"], np.float32).copy(),
+        },
         "linear_1": _linear(sd, "output_net.3"),
     }
 
 
 def _conv(sd, name) -> dict:
-    return {"kernel": np.asarray(sd[f"{name}.weight"], np.float32).transpose(2, 1, 0).copy(),
-            "bias": np.asarray(sd[f"{name}.bias"], np.float32).copy()}
+    return {
+        "kernel": np.asarray(sd[f"{name}.weight"], np.float32).transpose(2, 1, 0).copy(),
+        "bias": np.asarray(sd[f"{name}.bias"], np.float32).copy(),
+    }
 
 
 def convert_state_dicts(
     states: Mapping[str, Mapping[str, np.ndarray]], where: str = "checkpoint"
 ) -> tuple[dict, EvaluatorModelConfig]:
-    """{'movement_encoder', 'motion_encoder', 'text_encoder'} torch state dicts (numpy) -> (params, sizes)."""
+    """{'movement_encoder', 'motion_encoder', 'text_encoder'} torch state dicts (numpy) ->
+    (params, sizes)."""
     cfg = infer_model_config(states, where)
     shapes = expected_shapes(cfg)
     for key in STATE_KEYS:
         check_state_dict(dict(states[key]), shapes[key], f"{where} [{key}]")
     mov, mot, txt = (states[k] for k in STATE_KEYS)
     params = {
-        "movement_encoder": {"conv_0": _conv(mov, "main.0"), "conv_1": _conv(mov, "main.3"),
-                             "out_net": _linear(mov, "out_net")},
-        "motion_encoder": {"input_emb": _linear(mot, "input_emb"), "gru": _gru(mot, "gru"),
-                           "output_net": _head(mot)},
-        "text_encoder": {"pos_emb": _linear(txt, "pos_emb"), "input_emb": _linear(txt, "input_emb"),
-                         "gru": _gru(txt, "gru"), "output_net": _head(txt)},
+        "movement_encoder": {
+            "conv_0": _conv(mov, "main.0"),
+            "conv_1": _conv(mov, "main.3"),
+            "out_net": _linear(mov, "out_net"),
+        },
+        "motion_encoder": {
+            "input_emb": _linear(mot, "input_emb"),
+            "gru": _gru(mot, "gru"),
+            "output_net": _head(mot),
+        },
+        "text_encoder": {
+            "pos_emb": _linear(txt, "pos_emb"),
+            "input_emb": _linear(txt, "input_emb"),
+            "gru": _gru(txt, "gru"),
+            "output_net": _head(txt),
+        },
     }
     return params, cfg
 
@@ -166,52 +202,26 @@ def load_official_checkpoint(path: str | Path) -> tuple[dict, EvaluatorModelConf
     if not isinstance(obj, dict) or any(k not in obj for k in STATE_KEYS):
         found = sorted(obj) if isinstance(obj, dict) else type(obj).__name__
         raise DataError(
-            f"{path}: expected a dict with keys {list(STATE_KEYS)} (the T2M evaluator's finest.tar), found {found}"
+            f"{path}: expected a dict with keys {list(STATE_KEYS)} (the T2M evaluator's "
+            f"finest.tar), found {found}"
         )
-    states = {k: {n: v for n, v in to_numpy_tree(obj[k]).items() if isinstance(v, np.ndarray)} for k in STATE_KEYS}
+    states = {
+        k: {n: v for n, v in to_numpy_tree(obj[k]).items() if isinstance(v, np.ndarray)}
+        for k in STATE_KEYS
+    }
     return convert_state_dicts(states, str(path))
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------
 # Torch-free evaluator folder
 
 
-def flatten(tree: Mapping, prefix: str = "") -> dict[str, np.ndarray]:
-    out = {}
-    for k, v in tree.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, Mapping):
-            out.update(flatten(v, name + "/"))
-        else:
-            out[name] = np.ascontiguousarray(np.asarray(v, np.float32))
-    return out
-
-
-def unflatten(flat: Mapping[str, np.ndarray]) -> dict:
-    tree: dict = {}
-    for name, v in flat.items():
-        node = tree
-        *parents, leaf = name.split("/")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = v
-    return tree
-
-
 def _save_tensors(path: Path, tensors: dict[str, np.ndarray]) -> None:
-    io.save_tensors(path, tensors, {"format": FORMAT})
+    fileio.save_tensors(path, tensors, {"format": FORMAT})
 
 
 def _load_tensors(path: Path) -> dict[str, np.ndarray]:
-    return io.load_tensors(path, "an evaluator folder needs it")
+    return fileio.load_tensors(path, "an evaluator folder needs it")
 
 
 @dataclasses.dataclass
@@ -236,8 +246,8 @@ def save_evaluator(
     mean: np.ndarray | None = None,
     std: np.ndarray | None = None,
     text_kind: str = "glove",
-    max_text_len: int = 20,
-    max_motion_length: int = 196,
+    max_text_len: int = MAX_TEXT_LEN,
+    max_motion_length: int = MAX_MOTION_LENGTH,
     provenance: dict | None = None,
 ) -> Path:
     """Write an evaluator folder (each file atomically; evaluator.json last)."""
@@ -246,11 +256,12 @@ def save_evaluator(
     word_vectors = np.asarray(word_vectors, np.float32)
     if word_vectors.shape != (len(vocab), model.dim_word):
         raise DataError(
-            f"word vectors {word_vectors.shape} do not match {len(vocab)} words x dim_word {model.dim_word}"
+            f"word vectors {word_vectors.shape} do not match {len(vocab)} words x "
+            f"dim_word {model.dim_word}"
         )
     _save_tensors(out / "params.safetensors", flatten(params))
     _save_tensors(out / "text.safetensors", {"word_vectors": word_vectors})
-    io.write_json(out / "vocab.json", list(vocab.words))
+    fileio.write_json(out / "vocab.json", list(vocab.words))
     if mean is not None:
         stats = {"mean": np.asarray(mean, np.float32), "std": np.asarray(std, np.float32)}
         _save_tensors(out / "normalizer.safetensors", stats)
@@ -265,7 +276,7 @@ def save_evaluator(
         "normalizer": mean is not None,
         "provenance": provenance or {},
     }
-    io.write_json(out / "evaluator.json", meta)
+    fileio.write_json(out / "evaluator.json", meta)
     return out
 
 
@@ -275,17 +286,21 @@ def read_evaluator(path: str | Path) -> EvaluatorFiles:
     meta_path = path / "evaluator.json"
     if not meta_path.is_file():
         raise DataError(
-            f"{path}: not an evaluator folder (no evaluator.json). Convert the official weights with "
+            f"{path}: not an evaluator folder (no evaluator.json). "
+            "Convert the official weights with "
             "`bmocap evaluator convert` or train one with `bmocap evaluator train`."
         )
     meta = json.loads(meta_path.read_text())
     if meta.get("format") != FORMAT or int(meta.get("version", 0)) > VERSION:
         raise DataError(
-            f"{meta_path}: format {meta.get('format')!r} v{meta.get('version')} is not {FORMAT} v<={VERSION}"
+            f"{meta_path}: format {meta.get('format')!r} v{meta.get('version')} is not "
+            f"{FORMAT} v<={VERSION}"
         )
     model = model_config_from_dict(meta["model"])
     params = unflatten(_load_tensors(path / "params.safetensors"))
-    words = json.loads((path / "vocab.json").read_text()) if (path / "vocab.json").is_file() else None
+    words = (
+        json.loads((path / "vocab.json").read_text()) if (path / "vocab.json").is_file() else None
+    )
     if words is None:
         raise DataError(f"{path / 'vocab.json'}: file not found (an evaluator folder needs it)")
     vectors = _load_tensors(path / "text.safetensors")["word_vectors"]
@@ -296,18 +311,26 @@ def read_evaluator(path: str | Path) -> EvaluatorFiles:
     return EvaluatorFiles(params, model, Vocabulary(tuple(words)), vectors, mean, std, meta)
 
 
-def _load_meta_stats(meta_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    out = []
-    for name in ("mean.npy", "std.npy"):
-        p = meta_dir / name
-        if not p.is_file():
-            p = meta_dir / name.capitalize()
-        if not p.is_file():
-            raise DataError(
-                f"{meta_dir}: no {name} (the evaluator's meta folder, e.g. checkpoints/t2m/Comp_v6_KLD01/meta)"
-            )
-        out.append(np.load(p, allow_pickle=False).astype(np.float32))
-    return out[0], out[1]
+def load_evaluator(path: str | Path) -> Evaluator:
+    """An evaluator folder (converted official weights or a trained evaluator; a training workdir
+    holding one in evaluator/ works too) -> the `Evaluator` wrapper."""
+    path = Path(path)
+    if (path / "evaluator" / "evaluator.json").is_file() and not (
+        path / "evaluator.json"
+    ).is_file():
+        path = path / "evaluator"  # a training workdir
+    files = read_evaluator(path)
+    return Evaluator(
+        model=model_from_config(files.model),
+        params=jax.tree.map(jnp.asarray, files.params),
+        vocab=files.vocab,
+        word_vectors=np.asarray(files.word_vectors, np.float32),
+        mean=files.mean,
+        std=files.std,
+        max_text_len=int(files.meta.get("text", {}).get("max_text_len", MAX_TEXT_LEN)),
+        max_motion_length=int(files.meta.get("max_motion_length", MAX_MOTION_LENGTH)),
+        meta=files.meta,
+    )
 
 
 def convert_official(
@@ -326,13 +349,25 @@ def convert_official(
     params, model = load_official_checkpoint(checkpoint)
     vocab, vectors = load_glove(glove_dir)
     if vectors.shape[1] != model.dim_word:
-        raise DataError(f"{glove_dir}: word vectors are {vectors.shape[1]}-d, the checkpoint expects {model.dim_word}")
+        raise DataError(
+            f"{glove_dir}: word vectors are {vectors.shape[1]}-d, "
+            f"the checkpoint expects {model.dim_word}"
+        )
     mean = std = None
     if meta_dir is not None:
-        mean, std = _load_meta_stats(Path(meta_dir))
+        mean, std = load_meta_stats(meta_dir)
         if mean.shape != (model.dim_pose,) or std.shape != (model.dim_pose,):
-            raise DataError(f"{meta_dir}: mean/std shapes {mean.shape}/{std.shape}, expected ({model.dim_pose},)")
-    provenance = {"source": "official T2M evaluator", "checkpoint": Path(checkpoint).name,
-                  "checkpoint_sha256": file_sha256(checkpoint), "glove_dir": Path(glove_dir).name,
-                  "meta": None if meta_dir is None else str(Path(meta_dir).name)}
-    return save_evaluator(out_dir, params, model, vocab, vectors, mean, std, text_kind="glove", provenance=provenance)
+            raise DataError(
+                f"{meta_dir}: mean/std shapes {mean.shape}/{std.shape}, "
+                f"expected ({model.dim_pose},)"
+            )
+    provenance = {
+        "source": "official T2M evaluator",
+        "checkpoint": Path(checkpoint).name,
+        "checkpoint_sha256": file_sha256(checkpoint),
+        "glove_dir": Path(glove_dir).name,
+        "meta": None if meta_dir is None else str(Path(meta_dir).name),
+    }
+    return save_evaluator(
+        out_dir, params, model, vocab, vectors, mean, std, text_kind="glove", provenance=provenance
+    )

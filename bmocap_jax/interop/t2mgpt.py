@@ -1,42 +1,7 @@
-"""Pretrained T2M-GPT checkpoints (VQ-VAE, transformer) -> Flax, and the torch-free folder format.
-
-    from bmocap_jax.interop import t2mgpt
-    vq = t2mgpt.load_vqvae(path)                # net_last.pth ({'net': sd}) or a converted folder
-    codes = vq.encode(x)                        # (B, T, 263) normalised -> (B, T // 4) int32
-    recon = vq.decode(codes)                    # -> (B, T, 263) normalised
-    gpt = t2mgpt.load_transformer(path)         # net_best_fid.pth ({'trans': sd}) or a folder
-    logits = gpt.logits(clip_feature, codes)    # (B, 512), (B, L) -> (B, L + 1, K + 1)
-    tokens, lengths = gpt.sample(clip_feature, key=None, greedy=True)
-
-Sizes come from the tensors: K and code_dim from the codebook, width and the input dimension from
-the first encoder conv, down_t and depth from the key structure, the stride from the
-downsampling kernel; the transformer's K from the head, E and clip_dim from cond_emb, block_size
-from the positional table, num_layers from the block count, fc_rate from the MLP. What shapes
-cannot tell is assumed and recorded: the VQ's dilation growth (3) and activation ('relu'), the
-transformer's dropout (0.1) and n_head (embed_dim // 64: 16 for E = 1024, 8 for E = 512;
-override with `n_head`). Every name and shape is then checked (`check_state_dict` lists the
-missing, unexpected and mis-shaped names).
-
-Dropped on conversion, after checks: `trans_base.pos_embedding.weight` (a learned table that
-T2M-GPT's forward never uses), every `attn.mask` (verified to be the causal mask) and
-`trans_base.pos_embed.embed` (verified to be the fixed sinusoid, which the Flax model computes).
-
-The codebook seeds the EMA state (`seed_codebook`): codewords = codebook, ema_count = 1,
-ema_sum = codewords x ema_count, initialized = True. T2M-GPT itself forgets its EMA statistics
-when it reloads a checkpoint and re-initialises the codebook from the first training batch; here
-fine-tuning continues from the loaded codes. A count of 1 is the value T2M-GPT gives every code at
-its own initialisation: a code must then be hit about once per batch to stay alive, and codes the
-first fine-tuning batches do not use are reset as usual (pass a larger `ema_count` to
-`seed_codebook` to give them more time).
-
-A converted folder (written by `convert` / `bmocap import-t2mgpt`, each file atomically, the
-manifest last; reading it needs neither torch nor pickle)::
-
-    t2mgpt.json              format, version, each part's sizes, assumptions and source (name, sha256)
-    vqvae.safetensors        params/encoder/..., params/decoder/... and codebook (K, code_dim)
-    transformer.safetensors  trans_base/..., trans_head/...
-    normalizer.safetensors   mean, std (263,): T2M-GPT's meta stats (with --meta)
-    evaluator/               the T2M evaluator folder (bmocap_jax.interop.t2m_evaluator)
+"""Pretrained T2M-GPT checkpoints (VQ-VAE, transformer) -> Flax, and the torch-free folder format:
+name maps, shape inference and checks, conversion, codebook seeding and the loaders
+(`load_vqvae` returns a `tokenizer.inference.Tokenizer`, `load_transformer` a
+`generator.inference.Generator`). See docs/interop.md.
 """
 
 from __future__ import annotations
@@ -51,14 +16,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bmocap_jax.configs.tokenizer import ModelConfig, QuantizerConfig
-from bmocap_jax.data import io
+from bmocap_jax import fileio
+from bmocap_jax.configs.tokenizer import ModelConfig, QuantizerConfig, TokenizerConfig
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.normalization import Normalizer
 from bmocap_jax.generator import gpt as gpt_lib
-from bmocap_jax.generator import sampling
-from bmocap_jax.interop.t2m_evaluator import _load_meta_stats, file_sha256, flatten, unflatten
-from bmocap_jax.interop.torch_checkpoint import check_state_dict, load_state_dict
+from bmocap_jax.generator.inference import Generator
+from bmocap_jax.interop.torch_checkpoint import (
+    check_state_dict,
+    file_sha256,
+    flatten,
+    load_meta_stats,
+    load_state_dict,
+    unflatten,
+)
+from bmocap_jax.tokenizer import steps
+from bmocap_jax.tokenizer.inference import Tokenizer
 
 Array = jax.Array
 
@@ -110,7 +83,11 @@ def vq_name_map(cfg: ModelConfig) -> NameMap:
         _conv(m, f"{dec}.{2 + i}.2", pd + (f"model_{2 + i}_2",), w, w, 3)
     _conv(m, f"{dec}.{2 + n}", pd + (f"model_{2 + n}",), w, w, 3)
     _conv(m, f"{dec}.{4 + n}", pd + (f"model_{4 + n}",), cfg.input_dim, w, 3)
-    m["vqvae.quantizer.codebook"] = (("codebook", "quantizer", "codewords"), (cfg.num_codes, d), "copy")
+    m["vqvae.quantizer.codebook"] = (
+        ("codebook", "quantizer", "codewords"),
+        (cfg.num_codes, d),
+        "copy",
+    )
     return m
 
 
@@ -133,7 +110,11 @@ def _require(sd: Mapping[str, Any], names: list[str], what: str, where: str) -> 
 def infer_vq_config(sd: Mapping[str, Any], where: str = "checkpoint", *, dilation_growth: int = 3,
                     activation: str = "relu") -> ModelConfig:
     """ModelConfig from tensor shapes (dilation growth and activation cannot be seen: assumed)."""
-    first, down, code = "vqvae.encoder.model.0.weight", "vqvae.encoder.model.2.0.weight", "vqvae.quantizer.codebook"
+    first, down, code = (
+        "vqvae.encoder.model.0.weight",
+        "vqvae.encoder.model.2.0.weight",
+        "vqvae.quantizer.codebook",
+    )
     _require(sd, [first, down, code], "VQ-VAE", where)
     down_t = 0
     while f"vqvae.encoder.model.{2 + down_t}.0.weight" in sd:
@@ -143,13 +124,22 @@ def infer_vq_config(sd: Mapping[str, Any], where: str = "checkpoint", *, dilatio
         depth += 1
     width, input_dim, _ = _shape(sd, first)
     num_codes, code_dim = _shape(sd, code)
-    return ModelConfig(input_dim=input_dim, width=width, code_dim=code_dim, num_codes=num_codes, down_t=down_t,
-                       stride_t=max(_shape(sd, down)[2] // 2, 1), depth=depth, dilation_growth=dilation_growth,
-                       activation=activation)
+    return ModelConfig(
+        input_dim=input_dim,
+        width=width,
+        code_dim=code_dim,
+        num_codes=num_codes,
+        down_t=down_t,
+        stride_t=max(_shape(sd, down)[2] // 2, 1),
+        depth=depth,
+        dilation_growth=dilation_growth,
+        activation=activation,
+    )
 
 
 def seed_codebook(codewords: np.ndarray, ema_count: float = 1.0) -> dict:
-    """The 'codebook' collection of a loaded codebook: training continues from it (see module doc)."""
+    """The 'codebook' collection of a loaded codebook: training continues from it (see module
+    doc)."""
     cw = jnp.asarray(codewords, jnp.float32)
     count = jnp.full((cw.shape[0],), ema_count, jnp.float32)
     return {"quantizer": {"codewords": cw, "ema_sum": cw * count[:, None], "ema_count": count,
@@ -179,8 +169,13 @@ def _apply_map(sd: Mapping[str, Any], name_map: NameMap) -> dict:
     return tree
 
 
-def convert_vq_state_dict(sd: Mapping[str, Any], where: str = "checkpoint", *, dilation_growth: int = 3,
-                          activation: str = "relu") -> tuple[dict, ModelConfig]:
+def convert_vq_state_dict(
+    sd: Mapping[str, Any],
+    where: str = "checkpoint",
+    *,
+    dilation_growth: int = 3,
+    activation: str = "relu",
+) -> tuple[dict, ModelConfig]:
     """T2M-GPT VQ state dict (numpy) -> ({'params': ..., 'codebook_raw': (K, D)}, ModelConfig).
 
     The tensors are views (no copies); `vq_variables` seeds the codebook collection.
@@ -189,7 +184,10 @@ def convert_vq_state_dict(sd: Mapping[str, Any], where: str = "checkpoint", *, d
     name_map = vq_name_map(cfg)
     check_state_dict(dict(sd), vq_expected_shapes(cfg), where)
     tree = _apply_map(sd, name_map)
-    return {"params": tree["params"], "codebook_raw": tree["codebook"]["quantizer"]["codewords"]}, cfg
+    return {
+        "params": tree["params"],
+        "codebook_raw": tree["codebook"]["quantizer"]["codewords"],
+    }, cfg
 
 
 def vq_variables(converted: dict, ema_count: float = 1.0) -> dict:
@@ -202,7 +200,9 @@ def vq_variables(converted: dict, ema_count: float = 1.0) -> dict:
 # Transformer: names, shapes, inference
 
 
-def _linear(m: NameMap, torch_name: str, path: tuple[str, ...], out: int, inp: int, bias: bool = True) -> None:
+def _linear(
+    m: NameMap, torch_name: str, path: tuple[str, ...], out: int, inp: int, bias: bool = True
+) -> None:
     m[f"{torch_name}.weight"] = (path + ("kernel",), (out, inp), "linear")
     if bias:
         m[f"{torch_name}.bias"] = (path + ("bias",), (out,), "copy")
@@ -214,11 +214,16 @@ def _layer_norm(m: NameMap, torch_name: str, path: tuple[str, ...], dim: int) ->
 
 
 def gpt_name_map(cfg: gpt_lib.GPTConfig) -> NameMap:
-    """Every converted entry of T2M-GPT's transformer state dict (the dropped ones: `gpt_dropped`)."""
+    """Every converted entry of T2M-GPT's transformer state dict (the dropped ones:
+    `gpt_dropped`)."""
     m: NameMap = {}
     e, k = cfg.embed_dim, cfg.num_codes
     p = ("params",)
-    m["trans_base.tok_emb.weight"] = (p + ("trans_base", "tok_emb", "embedding"), (k + 2, e), "copy")
+    m["trans_base.tok_emb.weight"] = (
+        p + ("trans_base", "tok_emb", "embedding"),
+        (k + 2, e),
+        "copy",
+    )
     _linear(m, "trans_base.cond_emb", p + ("trans_base", "cond_emb"), e, cfg.clip_dim)
     for half in ("trans_base", "trans_head"):
         for i in range(cfg.num_layers):
@@ -245,19 +250,28 @@ def gpt_dropped(cfg: gpt_lib.GPTConfig) -> dict[str, tuple[int, ...]]:
 
 
 def gpt_expected_shapes(cfg: gpt_lib.GPTConfig) -> dict[str, tuple[int, ...]]:
-    return {**{name: shape for name, (_, shape, _) in gpt_name_map(cfg).items()}, **gpt_dropped(cfg)}
+    return {
+        **{name: shape for name, (_, shape, _) in gpt_name_map(cfg).items()},
+        **gpt_dropped(cfg),
+    }
 
 
 def default_n_head(embed_dim: int) -> int:
     """embed_dim // 64 (T2M-GPT's two published widths: 1024 -> 16 heads, 512 -> 8)."""
     if embed_dim < 64 or embed_dim % 64:
-        raise ConfigError(f"cannot guess n_head for embed_dim {embed_dim} (shapes do not show it): pass n_head")
+        raise ConfigError(
+            f"cannot guess n_head for embed_dim {embed_dim} (shapes do not show it): pass n_head"
+        )
     return embed_dim // 64
 
 
 def infer_gpt_config(sd: Mapping[str, Any], where: str = "checkpoint", *, n_head: int | None = None,
                      dropout: float = 0.1) -> gpt_lib.GPTConfig:
-    head, cond, blocks = "trans_head.head.weight", "trans_base.cond_emb.weight", "trans_base.blocks.0.mlp.0.weight"
+    head, cond, blocks = (
+        "trans_head.head.weight",
+        "trans_base.cond_emb.weight",
+        "trans_base.blocks.0.mlp.0.weight",
+    )
     _require(sd, [head, cond, blocks], "transformer", where)
     k1, e = _shape(sd, head)
     block = None
@@ -275,16 +289,26 @@ def infer_gpt_config(sd: Mapping[str, Any], where: str = "checkpoint", *, n_head
     heads = default_n_head(e) if n_head is None else int(n_head)
     if e % heads:
         raise ConfigError(f"{where}: n_head {heads} does not divide embed_dim {e}")
-    return gpt_lib.GPTConfig(num_codes=k1 - 1, embed_dim=e, clip_dim=_shape(sd, cond)[1], block_size=block,
-                             num_layers=layers, n_head=heads, fc_rate=max(hidden // e, 1), dropout=dropout)
+    return gpt_lib.GPTConfig(
+        num_codes=k1 - 1,
+        embed_dim=e,
+        clip_dim=_shape(sd, cond)[1],
+        block_size=block,
+        num_layers=layers,
+        n_head=heads,
+        fc_rate=max(hidden // e, 1),
+        dropout=dropout,
+    )
 
 
 def _check_fixed_buffers(sd: Mapping[str, Any], cfg: gpt_lib.GPTConfig, where: str) -> None:
     table = np.asarray(sd["trans_base.pos_embed.embed"], np.float32)[:, 0, :]
     gap = float(np.max(np.abs(table - gpt_lib.sinusoid_table(cfg.block_size, cfg.embed_dim))))
     if not gap <= SINUSOID_TOLERANCE:
-        raise DataError(f"{where}: trans_base.pos_embed.embed is not the fixed sinusoid T2M-GPT uses "
-                        f"(max difference {gap:.3g}); this model cannot be reproduced")
+        raise DataError(
+            f"{where}: trans_base.pos_embed.embed is not the fixed sinusoid T2M-GPT uses "
+            f"(max difference {gap:.3g}); this model cannot be reproduced"
+        )
     tril = np.tril(np.ones((cfg.block_size, cfg.block_size), np.float32))
     bad = [n for n, s in gpt_dropped(cfg).items() if n.endswith("attn.mask")
            and not np.array_equal(np.asarray(sd[n], np.float32)[0, 0], tril)]
@@ -292,8 +316,13 @@ def _check_fixed_buffers(sd: Mapping[str, Any], cfg: gpt_lib.GPTConfig, where: s
         raise DataError(f"{where}: attention masks are not causal: {', '.join(bad[:5])}")
 
 
-def convert_gpt_state_dict(sd: Mapping[str, Any], where: str = "checkpoint", *, n_head: int | None = None,
-                           dropout: float = 0.1) -> tuple[dict, gpt_lib.GPTConfig]:
+def convert_gpt_state_dict(
+    sd: Mapping[str, Any],
+    where: str = "checkpoint",
+    *,
+    n_head: int | None = None,
+    dropout: float = 0.1,
+) -> tuple[dict, gpt_lib.GPTConfig]:
     """T2M-GPT transformer state dict (numpy) -> (Flax params (views, no copies), GPTConfig)."""
     cfg = infer_gpt_config(sd, where, n_head=n_head, dropout=dropout)
     check_state_dict(dict(sd), gpt_expected_shapes(cfg), where)
@@ -301,129 +330,14 @@ def convert_gpt_state_dict(sd: Mapping[str, Any], where: str = "checkpoint", *, 
     return _apply_map(sd, gpt_name_map(cfg))["params"], cfg
 
 
-# --------------------------------------------------------------------------------------------
-# Loaded models
-
-
-def _as_batch(x, ndim: int, what: str) -> tuple[Array, bool]:
-    a = jnp.asarray(x)
-    if a.ndim == ndim - 1:
-        return a[None], True
-    if a.ndim != ndim:
-        raise ValueError(f"{what}: expected {ndim} dims (batch first), got shape {a.shape}")
-    return a, False
-
-
-@dataclasses.dataclass
-class PretrainedVQ:
-    """A T2M-GPT VQ-VAE in Flax. Inputs and outputs are in normalised feature space."""
-
-    model: Any  # bmocap_jax.tokenizer.model.VQVAE
-    variables: dict
-    config: ModelConfig
-    normalizer: Normalizer | None = None
-    meta: dict = dataclasses.field(default_factory=dict)
-
-    @property
-    def downsampling(self) -> int:
-        return self.config.stride_t**self.config.down_t
-
-    @property
-    def num_codes(self) -> int:
-        return self.config.num_codes
-
-    def encode(self, x, mask=None) -> Array:
-        """(B, T, D) (or (T, D)) normalised features -> (B, T // 4) int32 codes (jitted)."""
-        from bmocap_jax.tokenizer import steps
-
-        xb, single = _as_batch(jnp.asarray(x, jnp.float32), 3, "encode")
-        if xb.shape[-1] != self.config.input_dim:
-            raise ValueError(f"encode: features must be {self.config.input_dim}-dim, got {xb.shape}")
-        codes = steps.encode(self.variables, xb, None if mask is None else jnp.asarray(mask), self.model)
-        return codes[0] if single else codes
-
-    def decode(self, codes, mask=None) -> Array:
-        """(B, L) (or (L,)) codes -> (B, 4 L, D) normalised features (jitted)."""
-        from bmocap_jax.tokenizer import steps
-
-        cb, single = _as_batch(jnp.asarray(codes, jnp.int32), 2, "decode")
-        out = steps.decode(self.variables, cb, None if mask is None else jnp.asarray(mask), self.model)
-        return out[0] if single else out
-
-    def decode_samples(self, tokens, lengths) -> tuple[Array, Array]:
-        """Sampled (tokens (B, L), lengths (B,)) -> (features (B, 4 L, D), frame mask (B, 4 L)).
-
-        Padding (PAD = K + 1 is no code) is replaced by code 0 and masked out, so each row
-        decodes exactly as it would alone at its own length.
-        """
-        tb, _ = _as_batch(jnp.asarray(tokens, jnp.int32), 2, "tokens")
-        valid = jnp.arange(tb.shape[1])[None, :] < jnp.asarray(lengths)[:, None]
-        out = self.decode(jnp.where(valid, tb, 0), valid)
-        return out, jnp.repeat(valid, self.downsampling, axis=1)
-
-    def normalize(self, features) -> Array:
-        return self._stats().normalize(jnp.asarray(features, jnp.float32))
-
-    def denormalize(self, x) -> Array:
-        return self._stats().denormalize(jnp.asarray(x, jnp.float32))
-
-    def _stats(self) -> Normalizer:
-        if self.normalizer is None:
-            raise DataError("no normalisation statistics: convert with --meta (T2M-GPT's meta mean.npy/std.npy) "
-                            "or build Normalizer.evaluator_scaled(Mean.npy, Std.npy) yourself")
-        return self.normalizer
-
-    def as_tokenizer(self):
-        """This VQ as a `training.tokenizer.Tokenizer` (unnormalised features in/out; needs stats)."""
-        from bmocap_jax.configs.tokenizer import TokenizerConfig
-        from bmocap_jax.training.tokenizer import Tokenizer
-
-        return Tokenizer(self.model, self.variables, self._stats(), TokenizerConfig(model=self.config))
-
-
-@dataclasses.dataclass
-class PretrainedTransformer:
-    """A T2M-GPT text-to-motion transformer in Flax (eval mode: dropout off)."""
-
-    model: gpt_lib.Text2MotionTransformer
-    params: dict
-    config: gpt_lib.GPTConfig
-    meta: dict = dataclasses.field(default_factory=dict)
-
-    def logits(self, clip_feature, codes) -> Array:
-        """(B, clip_dim), (B, L) with L <= block_size - 1 -> (B, L + 1, K + 1) (jitted).
-
-        Position 0 is the text slot; position j predicts token j.
-        """
-        clip, _ = _as_batch(jnp.asarray(clip_feature, jnp.float32), 2, "clip_feature")
-        idx, _ = _as_batch(jnp.asarray(codes, jnp.int32), 2, "codes")
-        if clip.shape[-1] != self.config.clip_dim or idx.shape[0] != clip.shape[0]:
-            raise ValueError(f"logits: clip_feature {clip.shape} and codes {idx.shape} must share the batch; "
-                             f"clip_dim is {self.config.clip_dim}")
-        return gpt_lib.logits(self.params, clip, idx, self.model)
-
-    def sample(self, clip_feature, key: Array | None = None, greedy: bool = True,
-               empty: str = "substitute") -> tuple[Array, Array]:
-        """(B, clip_dim) -> (tokens (B, block_size - 1) padded with PAD = K + 1, lengths (B,)).
-
-        Stops at END (not included); greedy argmax, or the full categorical distribution with
-        `key`; `empty` decides what a row that picks END first becomes (see generator.sampling).
-        """
-        clip, _ = _as_batch(jnp.asarray(clip_feature, jnp.float32), 2, "clip_feature")
-        if not greedy and key is None:
-            raise ValueError("categorical sampling (greedy=False) needs key=jax.random.key(...)")
-        if empty not in sampling.EMPTY_POLICIES:
-            raise ValueError(f"empty must be one of {sampling.EMPTY_POLICIES}, got {empty!r}")
-        tokens, lengths = sampling.sample_transformer(self.params, clip, None if greedy else key, model=self.model,
-                                                      greedy=greedy, empty="keep" if empty == "raise" else empty)
-        sampling.check_empty(lengths, empty)
-        return tokens, lengths
-
-
 def _build_vq(cfg: ModelConfig):
-    from bmocap_jax.tokenizer import steps
-
     return steps.build_model(cfg, QuantizerConfig())
+
+
+def _tokenizer(
+    cfg: ModelConfig, variables: dict, normalizer: Normalizer | None, meta: dict
+) -> Tokenizer:
+    return Tokenizer(_build_vq(cfg), variables, normalizer, TokenizerConfig(model=cfg), meta)
 
 
 def is_converted_folder(path: str | Path) -> bool:
@@ -435,7 +349,7 @@ def _source(path: Path, key: str, entries: int) -> dict:
 
 
 def load_vqvae(path: str | Path, *, meta: str | Path | None = None, dilation_growth: int = 3,
-               activation: str = "relu", ema_count: float = 1.0) -> PretrainedVQ:
+               activation: str = "relu", ema_count: float = 1.0) -> Tokenizer:
     """A VQ-VAE from a T2M-GPT .pth (torch needed) or from a converted folder (no torch).
 
     `meta` (a folder with mean.npy/std.npy) gives the normalisation stats (a folder converted
@@ -445,17 +359,21 @@ def load_vqvae(path: str | Path, *, meta: str | Path | None = None, dilation_gro
     if path.is_dir():
         vq = _read_vq_folder(path, ema_count)
         if meta is not None:
-            vq.normalizer = _normalizer_from_meta(Path(meta), vq.config.input_dim)
+            vq.normalizer = _normalizer_from_meta(Path(meta), vq.config.model.input_dim)
         return vq
     sd = load_state_dict(path, VQ_KEY)
-    converted, cfg = convert_vq_state_dict(sd, str(path), dilation_growth=dilation_growth, activation=activation)
+    converted, cfg = convert_vq_state_dict(
+        sd, str(path), dilation_growth=dilation_growth, activation=activation
+    )
     norm = None if meta is None else _normalizer_from_meta(Path(meta), cfg.input_dim)
-    info = {"source": _source(path, VQ_KEY, len(sd)), "assumed": {"dilation_growth": dilation_growth,
-                                                                  "activation": activation}}
-    return PretrainedVQ(_build_vq(cfg), vq_variables(converted, ema_count), cfg, norm, info)
+    info = {
+        "source": _source(path, VQ_KEY, len(sd)),
+        "assumed": {"dilation_growth": dilation_growth, "activation": activation},
+    }
+    return _tokenizer(cfg, vq_variables(converted, ema_count), norm, info)
 
 
-def load_transformer(path: str | Path, *, n_head: int | None = None) -> PretrainedTransformer:
+def load_transformer(path: str | Path, *, n_head: int | None = None) -> Generator:
     """A transformer from a T2M-GPT .pth (torch needed) or from a converted folder (no torch).
 
     `n_head` overrides the default embed_dim // 64 for a .pth (a folder stores its own).
@@ -466,8 +384,11 @@ def load_transformer(path: str | Path, *, n_head: int | None = None) -> Pretrain
     sd = load_state_dict(path, GPT_KEY)
     params, cfg = convert_gpt_state_dict(sd, str(path), n_head=n_head)
     params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
-    info = {"source": _source(path, GPT_KEY, len(sd)), "n_head": "given" if n_head else "embed_dim // 64"}
-    return PretrainedTransformer(gpt_lib.build_model(cfg), params, cfg, info)
+    info = {
+        "source": _source(path, GPT_KEY, len(sd)),
+        "n_head": "given" if n_head else "embed_dim // 64",
+    }
+    return Generator(gpt_lib.build_model(cfg), params, cfg, info)
 
 
 # --------------------------------------------------------------------------------------------
@@ -475,11 +396,11 @@ def load_transformer(path: str | Path, *, n_head: int | None = None) -> Pretrain
 
 
 def _save_tensors(path: Path, tensors: dict[str, np.ndarray], part: str) -> None:
-    io.save_tensors(path, tensors, {"format": FORMAT, "part": part})
+    fileio.save_tensors(path, tensors, {"format": FORMAT, "part": part})
 
 
 def _load_tensors(path: Path) -> dict[str, np.ndarray]:
-    return io.load_tensors(path, f"the folder's {MANIFEST} lists it")
+    return fileio.load_tensors(path, f"the folder's {MANIFEST} lists it")
 
 
 def read_manifest(folder: str | Path) -> dict:
@@ -490,7 +411,10 @@ def read_manifest(folder: str | Path) -> dict:
                         "convert the checkpoints with `bmocap import-t2mgpt`")
     meta = json.loads(path.read_text())
     if meta.get("format") != FORMAT or int(meta.get("version", 0)) > VERSION:
-        raise DataError(f"{path}: format {meta.get('format')!r} v{meta.get('version')} is not {FORMAT} v<={VERSION}")
+        raise DataError(
+            f"{path}: format {meta.get('format')!r} v{meta.get('version')} "
+            f"is not {FORMAT} v<={VERSION}"
+        )
     return meta
 
 
@@ -498,8 +422,11 @@ def _part(folder: Path, name: str) -> dict:
     meta = read_manifest(folder)
     if not meta.get(name):
         have = [k for k in ("vqvae", "transformer", "normalizer", "evaluator") if meta.get(k)]
-        raise DataError(f"{folder}: holds no {name} (it has: {', '.join(have) or 'nothing'}); "
-                        f"add it with `bmocap import-t2mgpt --{'vq' if name == 'vqvae' else 'trans'} FILE --out {folder}`")
+        raise DataError(
+            f"{folder}: holds no {name} (it has: {', '.join(have) or 'nothing'}); "
+            f"add it with `bmocap import-t2mgpt --{'vq' if name == 'vqvae' else 'trans'} "
+            f"FILE --out {folder}`"
+        )
     return meta
 
 
@@ -510,7 +437,7 @@ def _read_normalizer(folder: Path, meta: dict) -> Normalizer | None:
     return Normalizer.create(stats["mean"], stats["std"])
 
 
-def _read_vq_folder(folder: Path, ema_count: float = 1.0) -> PretrainedVQ:
+def _read_vq_folder(folder: Path, ema_count: float = 1.0) -> Tokenizer:
     meta = _part(folder, "vqvae")
     part = meta["vqvae"]
     cfg = ModelConfig(**part["model"])
@@ -519,20 +446,22 @@ def _read_vq_folder(folder: Path, ema_count: float = 1.0) -> PretrainedVQ:
         raise DataError(f"{folder / part['file']}: no codebook tensor")
     tree = unflatten({k: v for k, v in flat.items() if k != "codebook"})
     converted = {"params": tree.get("params", {}), "codebook_raw": flat["codebook"]}
-    model = _build_vq(cfg)
     variables = vq_variables(converted, ema_count)
-    _check_tree(variables["params"], _vq_param_shapes(model, cfg), folder / part["file"])
-    return PretrainedVQ(model, variables, cfg, _read_normalizer(folder, meta), part)
+    vq = _tokenizer(cfg, variables, _read_normalizer(folder, meta), part)
+    _check_tree(variables["params"], _vq_param_shapes(vq.model, cfg), folder / part["file"])
+    return vq
 
 
-def _read_gpt_folder(folder: Path) -> PretrainedTransformer:
+def _read_gpt_folder(folder: Path) -> Generator:
     meta = _part(folder, "transformer")
     part = meta["transformer"]
     cfg = gpt_lib.GPTConfig(**part["model"])
     model = gpt_lib.build_model(cfg)
-    params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), unflatten(_load_tensors(folder / part["file"])))
+    params = jax.tree.map(
+        lambda a: jnp.asarray(a, jnp.float32), unflatten(_load_tensors(folder / part["file"]))
+    )
     _check_tree(params, gpt_lib.param_shapes(model), folder / part["file"])
-    return PretrainedTransformer(model, params, cfg, part)
+    return Generator(model, params, cfg, part)
 
 
 def _vq_param_shapes(model, cfg: ModelConfig) -> dict:
@@ -552,7 +481,7 @@ def _check_tree(params: dict, abstract: dict, where: Path) -> None:
 
 
 def _normalizer_from_meta(meta_dir: Path, dim: int) -> Normalizer:
-    mean, std = _load_meta_stats(meta_dir)
+    mean, std = load_meta_stats(meta_dir)
     if mean.shape != (dim,) or std.shape != (dim,):
         raise DataError(f"{meta_dir}: mean/std shapes {mean.shape}/{std.shape}, expected ({dim},)")
     if not np.all(std > 0):
@@ -568,7 +497,10 @@ def _check_inputs(vq, trans, evaluator, glove, meta) -> None:
         if p is not None and not Path(p).is_file():
             problems.append(f"{flag} {p}: file not found")
     if evaluator is not None and glove is None:
-        problems.append("--evaluator needs --glove GLOVE_DIR (our_vab_data.npy, our_vab_words.pkl, our_vab_idx.pkl)")
+        problems.append(
+            "--evaluator needs --glove GLOVE_DIR "
+            "(our_vab_data.npy, our_vab_words.pkl, our_vab_idx.pkl)"
+        )
     if glove is not None and not Path(glove).is_dir():
         problems.append(f"--glove {glove}: folder not found")
     if meta is not None:
@@ -579,9 +511,16 @@ def _check_inputs(vq, trans, evaluator, glove, meta) -> None:
         raise DataError("cannot import the T2M-GPT weights:\n  " + "\n  ".join(problems))
 
 
-def convert(out: str | Path, *, vq: str | Path | None = None, trans: str | Path | None = None,
-            evaluator: str | Path | None = None, glove: str | Path | None = None, meta: str | Path | None = None,
-            n_head: int | None = None) -> dict:
+def convert(
+    out: str | Path,
+    *,
+    vq: str | Path | None = None,
+    trans: str | Path | None = None,
+    evaluator: str | Path | None = None,
+    glove: str | Path | None = None,
+    meta: str | Path | None = None,
+    n_head: int | None = None,
+) -> dict:
     """Convert the given T2M-GPT files into the folder `out`; returns the manifest.
 
     Every input is read and checked before anything is written; each file is written atomically
@@ -590,33 +529,55 @@ def convert(out: str | Path, *, vq: str | Path | None = None, trans: str | Path 
     _check_inputs(vq, trans, evaluator, glove, meta)
     out = Path(out)
     old = read_manifest(out) if is_converted_folder(out) else {}
-    manifest = {k: old.get(k) for k in ("vqvae", "transformer", "normalizer", "evaluator") if old.get(k)}
+    manifest = {
+        k: old.get(k) for k in ("vqvae", "transformer", "normalizer", "evaluator") if old.get(k)
+    }
     writes = []
     if vq is not None:
         vq = Path(vq)
         sd = load_state_dict(vq, VQ_KEY)
         converted, cfg = convert_vq_state_dict(sd, str(vq))
-        tensors = {**flatten({"params": converted["params"]}), "codebook": converted["codebook_raw"]}
+        tensors = {
+            **flatten({"params": converted["params"]}),
+            "codebook": converted["codebook_raw"],
+        }
         writes.append((VQ_FILE, tensors, "vqvae"))
-        manifest["vqvae"] = {"file": VQ_FILE, "model": dataclasses.asdict(cfg), "source": _source(vq, VQ_KEY, len(sd)),
-                             "assumed": {"dilation_growth": cfg.dilation_growth, "activation": cfg.activation},
-                             "codebook_seed": "codewords = codebook, ema_count = 1, ema_sum = codewords, initialized"}
+        manifest["vqvae"] = {
+            "file": VQ_FILE,
+            "model": dataclasses.asdict(cfg),
+            "source": _source(vq, VQ_KEY, len(sd)),
+            "assumed": {"dilation_growth": cfg.dilation_growth, "activation": cfg.activation},
+            "codebook_seed": (
+                "codewords = codebook, ema_count = 1, ema_sum = codewords, initialized"
+            ),
+        }
     if trans is not None:
         trans = Path(trans)
         sd = load_state_dict(trans, GPT_KEY)
         params, cfg = convert_gpt_state_dict(sd, str(trans), n_head=n_head)
         writes.append((GPT_FILE, flatten(params), "transformer"))
         manifest["transformer"] = {
-            "file": GPT_FILE, "model": dataclasses.asdict(cfg), "source": _source(trans, GPT_KEY, len(sd)),
+            "file": GPT_FILE,
+            "model": dataclasses.asdict(cfg),
+            "source": _source(trans, GPT_KEY, len(sd)),
             "assumed": {"n_head": "given" if n_head else "embed_dim // 64", "dropout": cfg.dropout},
             "dropped": sorted(gpt_dropped(cfg)),
         }
     if meta is not None:
         dim = manifest["vqvae"]["model"]["input_dim"] if manifest.get("vqvae") else 263
         norm = _normalizer_from_meta(Path(meta), dim)
-        writes.append((NORMALIZER_FILE, {"mean": np.asarray(norm.mean), "std": np.asarray(norm.std)}, "normalizer"))
-        manifest["normalizer"] = {"file": NORMALIZER_FILE, "source": Path(meta).name,
-                                  "kind": "T2M-GPT meta mean/std (evaluator-scaled std, used as they are)"}
+        writes.append(
+            (
+                NORMALIZER_FILE,
+                {"mean": np.asarray(norm.mean), "std": np.asarray(norm.std)},
+                "normalizer",
+            )
+        )
+        manifest["normalizer"] = {
+            "file": NORMALIZER_FILE,
+            "source": Path(meta).name,
+            "kind": "T2M-GPT meta mean/std (evaluator-scaled std, used as they are)",
+        }
     out.mkdir(parents=True, exist_ok=True)
     if evaluator is not None:
         from bmocap_jax.interop.t2m_evaluator import convert_official
@@ -625,5 +586,5 @@ def convert(out: str | Path, *, vq: str | Path | None = None, trans: str | Path 
         manifest["evaluator"] = {"folder": EVALUATOR_DIR, "source": Path(evaluator).name}
     for name, tensors, part in writes:
         _save_tensors(out / name, tensors, part)
-    io.write_json(out / MANIFEST, {"format": FORMAT, "version": VERSION, **manifest})
+    fileio.write_json(out / MANIFEST, {"format": FORMAT, "version": VERSION, **manifest})
     return read_manifest(out)

@@ -1,4 +1,5 @@
-"""Read PyTorch checkpoint files into nested dicts of numpy arrays (torch imported lazily).
+"""Read PyTorch checkpoint files into nested dicts of numpy arrays (torch imported lazily), and
+the helpers the converters share: flat tensor names, file hashes, the official meta statistics.
 
 torch is an optional extra (`pip install bmocap_jax[torch]`); nothing else in the project needs
 it once weights are converted to the torch-free format (safetensors + JSON).
@@ -6,6 +7,8 @@ it once weights are converted to the torch-free format (safetensors + JSON).
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +40,9 @@ def load_torch_file(path: str | Path) -> Any:
         with torch.serialization.safe_globals([argparse.Namespace]):
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001
-        raise DataError(f"{path}: not a readable PyTorch checkpoint ({type(exc).__name__}: {exc})") from exc
+        raise DataError(
+            f"{path}: not a readable PyTorch checkpoint ({type(exc).__name__}: {exc})"
+        ) from exc
 
 
 def to_numpy_tree(obj: Any) -> Any:
@@ -82,9 +87,66 @@ def check_state_dict(
     if missing or unexpected or misshaped:
         lines = [f"{where}: state dict does not match the expected layout"]
         if missing:
-            lines.append(f"  missing ({len(missing)}): " + ", ".join(missing[:20]) + (" ..." if len(missing) > 20 else ""))
+            lines.append(
+                f"  missing ({len(missing)}): "
+                + ", ".join(missing[:20])
+                + (" ..." if len(missing) > 20 else "")
+            )
         if unexpected:
-            lines.append(f"  unexpected ({len(unexpected)}): " + ", ".join(unexpected[:20]) + (" ..." if len(unexpected) > 20 else ""))
+            lines.append(
+                f"  unexpected ({len(unexpected)}): "
+                + ", ".join(unexpected[:20])
+                + (" ..." if len(unexpected) > 20 else "")
+            )
         if misshaped:
             lines.append(f"  mis-shaped ({len(misshaped)}): " + "; ".join(misshaped[:20]))
         raise DataError("\n".join(lines))
+
+
+def flatten(tree: Mapping, prefix: str = "") -> dict[str, np.ndarray]:
+    """Nested dict of arrays -> {"a/b/c": float32 array} (the names of a safetensors file)."""
+    out = {}
+    for k, v in tree.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(flatten(v, name + "/"))
+        else:
+            out[name] = np.ascontiguousarray(np.asarray(v, np.float32))
+    return out
+
+
+def unflatten(flat: Mapping[str, np.ndarray]) -> dict:
+    """The inverse of `flatten`."""
+    tree: dict = {}
+    for name, v in flat.items():
+        node = tree
+        *parents, leaf = name.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return tree
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_meta_stats(meta_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """mean.npy, std.npy (or Mean.npy, Std.npy) of an official meta folder, as float32."""
+    meta_dir = Path(meta_dir)
+    out = []
+    for name in ("mean.npy", "std.npy"):
+        p = meta_dir / name
+        if not p.is_file():
+            p = meta_dir / name.capitalize()
+        if not p.is_file():
+            raise DataError(
+                f"{meta_dir}: no {name} (the evaluator's meta folder, "
+                "e.g. checkpoints/t2m/Comp_v6_KLD01/meta)"
+            )
+        out.append(np.load(p, allow_pickle=False).astype(np.float32))
+    return out[0], out[1]

@@ -1,73 +1,7 @@
-"""Hierarchical local bone representation of a HumanML3D pose, spherical angles, 3-degree bins.
-
-Evolution (synthesis/evolution.py) and the pose-prior adapter (synthesis/prior.py) see a pose as
-a torso plus 13 limb bones B0..B12, each a unit direction in its own local frame and a length.
-The frames are exactly those of the Akhter & Black prior (Akhter & Black 2015, `global2local`),
-so that a mutation "about the local x axis" means the same thing as in the prior and in
-EvoSkeleton. Everything is computed in the **prior's coordinates**: a HumanML3D joint (x, y, z)
-becomes (x, z, y) (`REFLECT`, a determinant -1 map, its own inverse). The prior's data are
-mirror-handed relative to a right-handed, correctly labelled skeleton; without the reflection a
-normal elbow or knee bend reads as hyperextension.
-
-Bone vectors follow the prior's sign: **parent joint minus child joint** (they point from the
-child back to the parent).
-
-Torso frames (columns = axes; Gram-Schmidt of (side, back, side x back), see `torso_frame`),
-with back = pelvis - spine3 (pointing down the spine):
-
-* F_up  (upper body): side = r_shoulder - l_shoulder (17 - 16)
-* F_low (lower body): side = r_hip - l_hip (2 - 1)
-* F_col (collar extension): side = r_collar - l_collar (14 - 13)
-
-In a correctly labelled pose after the reflection, axis 1 points from the subject's left to
-its right, axis 2 down the spine and axis 3 backward (posterior).
-
-The 13 limb bones (`LIMB_BONES`, parent -> child HumanML3D joints) and their frames:
-
-===  ======================  ========  ===========================================
-B    bone                    joints    frame
-===  ======================  ========  ===========================================
-B0   head (neck->head)       12 -> 15  F_up
-B1   r collar->shoulder      14 -> 17  F_col
-B2   r shoulder->elbow       17 -> 19  F_up
-B3   r elbow->wrist          19 -> 21  child frame of B2 (prior model cell 1)
-B4   l collar->shoulder      13 -> 16  F_col
-B5   l shoulder->elbow       16 -> 18  F_up
-B6   l elbow->wrist          18 -> 20  child frame of B5
-B7   r hip->knee             2 -> 5    F_low
-B8   r knee->ankle           5 -> 8    child frame of B7
-B9   r ankle->foot           8 -> 11   child frame of B8 (chained: built on B8's frame)
-B10  l hip->knee             1 -> 4    F_low
-B11  l knee->ankle           4 -> 7    child frame of B10
-B12  l ankle->foot           7 -> 10   child frame of B11 (chained)
-===  ======================  ========  ===========================================
-
-A child frame (`child_frame`) is built from the frame R_prev in which the parent bone is
-expressed and the parent bone's global unit vector u: axis 1 = u, axis 2 = n = unit(a' x u)
-with a' = R_prev @ helper (the prior's vector `a`), or n = unit(u x R_prev @ rest) when u is
-parallel to a' (within 1e-4), axis 3 = u x n. `FrameSpec` carries helper and rest; the prior
-supplies them (`PosePrior.frame_spec`), so this module reads no files.
-
-The torso is the 9 joints that evolution never moves (`TORSO_JOINTS`: pelvis, hips, spine1-3,
-neck, collars). `to_global` rebuilds B1 and B4 first, because F_up is built from the (rebuilt)
-shoulders; then the head and the arms, then the legs, parent bones before children. A collar
-swap therefore turns F_up a little and with it the global direction of the head and the upper
-arms, exactly as the prior would see the rebuilt pose.
-
-Spherical angles are MATLAB's cart2sph azimuth and elevation: theta = atan2(y, x) in
-[-180, 180] degrees, phi = atan2(z, sqrt(x^2 + y^2)) in [-90, 90]; the 0-based bins are
-floor((theta + 180) / 3) in 0..120 and floor((phi + 90) / 3) in 0..60 (the last bin is reached
-only at exactly +180 or +90 degrees).
-
-Coverage histograms (`coverage_directions`, one per bone of `topology.BONES`, 21 bones) use the
-appendix's sign, child minus parent:
-
-* the 13 limb bones: minus the local direction above (their own local frame, prior coordinates);
-* the 8 torso bones (pelvis->hips, pelvis->spine1, spine1->spine2, spine2->spine3, spine3->neck,
-  spine3->collars): the bone vector in the pose's **heading frame**, HumanML3D coordinates
-  rotated about Y so that the body's forward (from hips and shoulders) is +Z: x = subject's
-  left, y = up, z = forward. There theta = 90 is straight up; pelvis->right_hip lies near the
-  theta = +-180 seam.
+"""Hierarchical local bone representation of a HumanML3D pose: a torso plus 13 limb bones, each a
+unit direction in the Akhter & Black prior's local frames (prior coordinates) and a length;
+spherical angles, 3-degree bins and the per-bone coverage directions.
+See docs/representation.md#bone-frames.
 """
 
 from __future__ import annotations
@@ -109,7 +43,9 @@ COVERAGE_LIMB: tuple[int, ...] = tuple(
     next((b for b, (_, c) in enumerate(LIMB_BONES) if c == child), -1) for _, child in topo.BONES
 )
 
-assert all(PARENT_LIMB[b] < 0 or LIMB_BONES[PARENT_LIMB[b]][1] == LIMB_BONES[b][0] for b in range(13))
+assert all(
+    PARENT_LIMB[b] < 0 or LIMB_BONES[PARENT_LIMB[b]][1] == LIMB_BONES[b][0] for b in range(13)
+)
 assert sorted(BUILD_ORDER) == list(range(13))
 assert sorted(TORSO_JOINTS + tuple(c for _, c in LIMB_BONES)) == list(range(topo.NUM_JOINTS))
 
@@ -160,7 +96,8 @@ def child_frame(prev: Array, parent_unit: Array, rest: Array, helper: Array) -> 
     a = matvec(prev, jnp.broadcast_to(helper, parent_unit.shape))
     x1 = matvec(prev, jnp.broadcast_to(rest, parent_unit.shape))
     near = jnp.logical_or(
-        jnp.linalg.norm(parent_unit - a, axis=-1) < 1e-4, jnp.linalg.norm(parent_unit + a, axis=-1) < 1e-4
+        jnp.linalg.norm(parent_unit - a, axis=-1) < 1e-4,
+        jnp.linalg.norm(parent_unit + a, axis=-1) < 1e-4,
     )
     n = jnp.where(near[..., None], rot.cross(parent_unit, x1), rot.cross(a, parent_unit))
     n = _unit(n)
@@ -243,7 +180,8 @@ def spherical_angles(v: Array) -> tuple[Array, Array]:
 def angle_bins(v: Array, bin_deg: float = BIN_DEG) -> tuple[Array, Array, Array]:
     """(..., 3) -> 0-based (theta bin, phi bin) int32, clipped to the grid, and a finite flag.
 
-    Floor binning as the released prior code: floor((theta_deg + 180) / 3), floor((phi_deg + 90) / 3).
+    Floor binning as the released prior code: floor((theta_deg + 180) / 3),
+    floor((phi_deg + 90) / 3).
     Non-finite directions get bin 0 and finite = False.
     """
     theta, phi = spherical_angles(v)
@@ -280,7 +218,8 @@ def coverage_directions(joints: Array, spec: FrameSpec) -> Array:
 
 
 def direction_bins(directions: Array, bin_deg: float = BIN_DEG) -> Array:
-    """(..., 3) unit directions -> flat bin index theta_bin * 61 + phi_bin (int32); -1 if not finite."""
+    """(..., 3) unit directions -> flat bin index theta_bin * 61 + phi_bin (int32); -1 if not
+    finite."""
     tb, pb, finite = angle_bins(directions, bin_deg)
     n_phi = round(180.0 / bin_deg) + 1
     return jnp.where(finite, tb * n_phi + pb, -1)

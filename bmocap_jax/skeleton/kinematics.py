@@ -1,9 +1,9 @@
-"""Forward and inverse kinematics on the HumanML3D skeleton (pure jnp, any leading batch axes).
+"""Forward and inverse kinematics (pure jnp, any leading batch axes).
 
-A pose's rotations are stored per joint: entry 0 is the root rotation and entry k (k >= 1) is
-the local rotation of the bone that ends at joint k, relative to the accumulated rotation of
-`frame_parents[k]` (see `topology.rotation_parents`). The rest direction of bone k is
-`topology.RAW_OFFSETS[k]`, so the IK is "swing only": no twist is recovered.
+`tree_forward_kinematics` takes any hierarchy; the rest default to the HumanML3D skeleton: entry
+0 is the root rotation, entry k the local rotation of the bone ending at joint k relative to the
+accumulated rotation of `frame_parents[k]` (`topology.rotation_parents`), its rest direction
+`topology.RAW_OFFSETS[k]` (so the IK is swing only). `two_bone_ik` solves a limb analytically.
 """
 
 from __future__ import annotations
@@ -36,7 +36,9 @@ def bone_lengths(joints: Array, parents: Sequence[int] = topo.PARENTS) -> Array:
     return jnp.linalg.norm(bone_vectors(joints, parents), axis=-1)
 
 
-def across_vector(joints: Array, face_joints: Sequence[int] = topo.FACE_JOINTS, quirk: bool = False) -> Array:
+def across_vector(
+    joints: Array, face_joints: Sequence[int] = topo.FACE_JOINTS, quirk: bool = False
+) -> Array:
     """Body 'across' (left-to-right) vector from hips and shoulders, (..., 3), not normalised.
 
     face_joints are (right hip, left hip, right shoulder, left shoulder). With quirk=True the hip
@@ -51,7 +53,9 @@ def across_vector(joints: Array, face_joints: Sequence[int] = topo.FACE_JOINTS, 
 
 def forward_from_across(across: Array) -> Array:
     """Unnormalised forward = up x unit(across) (its length is the horizontal part of across)."""
-    return rot.cross(jnp.broadcast_to(jnp.asarray(UP, across.dtype), across.shape), rot.normalize(across))
+    return rot.cross(
+        jnp.broadcast_to(jnp.asarray(UP, across.dtype), across.shape), rot.normalize(across)
+    )
 
 
 def heading_from_forward(forward: Array) -> Array:
@@ -94,6 +98,43 @@ def inverse_kinematics(
     return jnp.stack(local, axis=-2)
 
 
+def tree_forward_kinematics(
+    rotations: Array,
+    translations: Array,
+    parents: Sequence[int],
+    frame_parents: Sequence[int] | None = None,
+) -> Array:
+    """Forward kinematics over any hierarchy: rotations (..., J, 4), translations (..., J, 3).
+
+    Joints are listed parents first (`parents[k] < k`, -1 for the root). Rotation k turns the
+    bone that ends at joint k: acc_k = acc_{frame_parents[k]} * rotations_k (acc_0 = rotations_0)
+    and joint_k = joint_{parents[k]} + acc_k translations_k, with joint_0 = translations_0.
+    `frame_parents` defaults to `parents`. For a hierarchy whose joint rotations turn their
+    children (BVH, SMPL), pass each joint its parent's rotation (identity at the root).
+    """
+    frame_parents = np.asarray(parents if frame_parents is None else frame_parents)
+    parents = np.asarray(parents)
+    later = np.arange(1, len(parents))
+    for name, p in (("parents", parents), ("frame_parents", frame_parents)):
+        if not ((p[1:] >= 0) & (p[1:] < later)).all():
+            raise ValueError(f"{name}: every joint must come after its parent, the root first")
+    batch = jnp.broadcast_shapes(rotations.shape[:-2], translations.shape[:-2])
+    num = rotations.shape[-2]
+    acc = jnp.broadcast_to(rotations, batch + (num, 4))
+    pos = jnp.broadcast_to(translations, batch + (num, 3))
+    depth = np.zeros(num, int)
+    for k in range(1, num):
+        depth[k] = 1 + max(depth[frame_parents[k]], depth[parents[k]])
+    for d in range(1, depth.max(initial=0) + 1):
+        ks = np.flatnonzero(
+            depth == d
+        )  # need only shallower joints; acc, pos at ks are still inputs
+        acc = acc.at[..., ks, :].set(rot.qmul(acc[..., frame_parents[ks], :], acc[..., ks, :]))
+        bone = rot.qrot(acc[..., ks, :], pos[..., ks, :])
+        pos = pos.at[..., ks, :].set(bone + pos[..., parents[ks], :])
+    return pos
+
+
 def forward_kinematics(
     local_rotations: Array,
     root_position: Array,
@@ -104,20 +145,21 @@ def forward_kinematics(
 ) -> Array:
     """Local rotations (..., J, 4) and root positions (..., 3) -> joints (..., J, 3).
 
-    offsets is (J, 3) or (..., J, 3): bone k's vector in the rest frame (length times rest direction).
+    `tree_forward_kinematics` with the HumanML3D skeleton's defaults; offsets is (J, 3) or
+    (..., J, 3): bone k's vector in the rest frame (length times rest direction).
     """
-    num = local_rotations.shape[-2]
-    offsets = jnp.broadcast_to(jnp.asarray(offsets, local_rotations.dtype), local_rotations.shape[:-1] + (3,))
-    acc = [None] * num
-    pos = [None] * num
-    acc[0] = local_rotations[..., 0, :] if use_root_rotation else rot.identity_quat(
-        local_rotations.shape[:-2], local_rotations.dtype
+    root_position = jnp.asarray(root_position)
+    offsets = jnp.asarray(offsets, local_rotations.dtype)
+    batch = jnp.broadcast_shapes(
+        local_rotations.shape[:-2], offsets.shape[:-2], root_position.shape[:-1]
     )
-    pos[0] = root_position
-    for k in range(1, num):
-        acc[k] = rot.qmul(acc[frame_parents[k]], local_rotations[..., k, :])
-        pos[k] = rot.qrot(acc[k], offsets[..., k, :]) + pos[parents[k]]
-    return jnp.stack(pos, axis=-2)
+    offsets = jnp.broadcast_to(offsets, batch + local_rotations.shape[-2:-1] + (3,))
+    root_position = jnp.broadcast_to(root_position, batch + (3,))
+    translations = jnp.concatenate([root_position[..., None, :], offsets[..., 1:, :]], axis=-2)
+    if not use_root_rotation:
+        ident = rot.identity_quat(local_rotations.shape[:-2] + (1,), local_rotations.dtype)
+        local_rotations = jnp.concatenate([ident, local_rotations[..., 1:, :]], axis=-2)
+    return tree_forward_kinematics(local_rotations, translations, parents, frame_parents)
 
 
 def forward_kinematics_matrices(
@@ -129,7 +171,9 @@ def forward_kinematics_matrices(
 ) -> Array:
     """As `forward_kinematics`, with local rotation matrices (..., J, 3, 3)."""
     num = local_matrices.shape[-3]
-    offsets = jnp.broadcast_to(jnp.asarray(offsets, local_matrices.dtype), local_matrices.shape[:-2] + (3,))
+    offsets = jnp.broadcast_to(
+        jnp.asarray(offsets, local_matrices.dtype), local_matrices.shape[:-2] + (3,)
+    )
     acc = [None] * num
     pos = [None] * num
     acc[0] = local_matrices[..., 0, :, :]
@@ -179,11 +223,14 @@ def depth_levels(parents: Sequence[int] = topo.PARENTS) -> list[np.ndarray]:
     depth = [0] * len(parents)
     for k in range(1, len(parents)):
         depth[k] = depth[parents[k]] + 1
-    return [np.array([k for k in range(1, len(parents)) if depth[k] == d]) for d in range(1, max(depth) + 1)]
+    return [
+        np.array([k for k in range(1, len(parents)) if depth[k] == d])
+        for d in range(1, max(depth) + 1)
+    ]
 
 
 def accumulate_rotations(local: Array, parents: Sequence[int] = topo.PARENTS) -> Array:
-    """Local rotations (..., J, 4) -> rotations accumulated down the true hierarchy (entry 0: root)."""
+    """Local rotations (..., J, 4) -> rotations accumulated down the true hierarchy (0: root)."""
     parent_idx = np.array([max(p, 0) for p in parents])
     acc = jnp.broadcast_to(local[..., :1, :], local.shape)
     for ks in depth_levels(parents):
@@ -212,3 +259,31 @@ def swing_inverse_kinematics(joints: Array, root_rotation: Array) -> Array:
         local = local.at[..., ks, :].set(q)
         acc = acc.at[..., ks, :].set(rot.qmul(acc[..., ps, :], q))
     return local
+
+
+def two_bone_ik(
+    root: Array,
+    target: Array,
+    upper: float,
+    lower: float,
+    pole: Array,
+    min_gap: float = 1e-3,
+    max_gap: float = 1e-4,
+) -> tuple[Array, Array]:
+    """Analytic two-bone IK (hip-knee-ankle, shoulder-elbow-wrist): positions (..., 3).
+
+    Returns (middle joint, end joint) for bones of lengths `upper` and `lower` from `root`
+    toward `target`. The end reaches the target when its distance from the root lies within
+    [|upper - lower| + min_gap, upper + lower - max_gap]; otherwise it stops on the line
+    root -> target at the nearest such distance. The middle joint bends toward the part of
+    `pole` perpendicular to that line.
+    """
+    d_vec = target - root
+    dist = jnp.linalg.norm(d_vec, axis=-1, keepdims=True)
+    u = d_vec / jnp.maximum(dist, 1e-6)
+    d = jnp.clip(dist, abs(upper - lower) + min_gap, upper + lower - max_gap)
+    x = (upper * upper - lower * lower + d * d) / (2.0 * d)
+    h = jnp.sqrt(jnp.maximum(upper * upper - x * x, 0.0))
+    p = pole - jnp.sum(pole * u, -1, keepdims=True) * u
+    p = p / jnp.maximum(jnp.linalg.norm(p, axis=-1, keepdims=True), 1e-6)
+    return root + x * u + h * p, root + d * u

@@ -62,11 +62,6 @@ def qinv(q: Array) -> Array:
     return q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
 
 
-def qnormalize(q: Array) -> Array:
-    """Unit quaternion."""
-    return normalize(q)
-
-
 def qrot(q: Array, v: Array) -> Array:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4): q v q*."""
     q, v = jnp.broadcast_arrays(q, jnp.concatenate([jnp.zeros_like(v[..., :1]), v], -1))
@@ -91,7 +86,9 @@ def qbetween(a: Array, b: Array) -> Array:
     norm = jnp.linalg.norm(q, axis=-1, keepdims=True)
     # Antiparallel fallback: rotate by pi about any axis orthogonal to a.
     helper = jnp.where(
-        jnp.abs(a[..., :1]) < 0.9, jnp.array([1.0, 0.0, 0.0], a.dtype), jnp.array([0.0, 1.0, 0.0], a.dtype)
+        jnp.abs(a[..., :1]) < 0.9,
+        jnp.array([1.0, 0.0, 0.0], a.dtype),
+        jnp.array([0.0, 1.0, 0.0], a.dtype),
     )
     axis = normalize(_cross(a, helper), eps=_EPS)
     half_turn = jnp.concatenate([jnp.zeros_like(w), axis], axis=-1)
@@ -136,10 +133,42 @@ def matrix_to_quat(m: Array) -> Array:
     # Four candidate solutions; pick the numerically largest pivot.
     cand = jnp.stack(
         [
-            jnp.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-            jnp.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-            jnp.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1]], -1),
-            jnp.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22], -1),
+            jnp.stack(
+                [
+                    1 + trace,
+                    m[..., 2, 1] - m[..., 1, 2],
+                    m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 1, 0] - m[..., 0, 1],
+                ],
+                -1,
+            ),
+            jnp.stack(
+                [
+                    m[..., 2, 1] - m[..., 1, 2],
+                    1 + m00 - m11 - m22,
+                    m[..., 0, 1] + m[..., 1, 0],
+                    m[..., 0, 2] + m[..., 2, 0],
+                ],
+                -1,
+            ),
+            jnp.stack(
+                [
+                    m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 0, 1] + m[..., 1, 0],
+                    1 - m00 + m11 - m22,
+                    m[..., 1, 2] + m[..., 2, 1],
+                ],
+                -1,
+            ),
+            jnp.stack(
+                [
+                    m[..., 1, 0] - m[..., 0, 1],
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    1 - m00 - m11 + m22,
+                ],
+                -1,
+            ),
         ],
         axis=-2,
     )
@@ -156,22 +185,12 @@ def quat_to_cont6d(q: Array) -> Array:
     return jnp.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
 
 
-def matrix_to_cont6d(m: Array) -> Array:
-    """(..., 3, 3) -> (..., 6): column 0 then column 1."""
-    return jnp.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
-
-
 def cont6d_to_matrix(d6: Array) -> Array:
     """(..., 6) -> (..., 3, 3): x = normalise(a); z = normalise(x cross b); y = z cross x."""
     x = normalize(d6[..., 0:3])
     z = normalize(_cross(x, d6[..., 3:6]))
     y = _cross(z, x)
     return jnp.stack([x, y, z], axis=-1)
-
-
-def cont6d_to_quat(d6: Array) -> Array:
-    """(..., 6) -> (..., 4)."""
-    return matrix_to_quat(cont6d_to_matrix(d6))
 
 
 def axis_angle_to_quat(aa: Array) -> Array:
@@ -193,11 +212,6 @@ def quat_to_axis_angle(q: Array) -> Array:
     small = s < 1e-7
     k = jnp.where(small, 2.0, angle / jnp.where(small, 1.0, s))
     return q[..., 1:] * k
-
-
-def axis_angle_to_matrix(aa: Array) -> Array:
-    """Rotation vectors -> matrices."""
-    return quat_to_matrix(axis_angle_to_quat(aa))
 
 
 def quat_about_axis(axis: Array, angle: Array) -> Array:
@@ -267,7 +281,11 @@ def slerp(q0: Array, q1: Array, t: Array) -> Array:
     """Spherical linear interpolation along the shorter arc; t broadcasts against q[..., 0]."""
     t = jnp.asarray(t, q0.dtype)[..., None]
     shape = jnp.broadcast_shapes(q0.shape, q1.shape, t.shape[:-1] + (4,))
-    q0, q1, t = jnp.broadcast_to(q0, shape), jnp.broadcast_to(q1, shape), jnp.broadcast_to(t, shape[:-1] + (1,))
+    q0, q1, t = (
+        jnp.broadcast_to(q0, shape),
+        jnp.broadcast_to(q1, shape),
+        jnp.broadcast_to(t, shape[:-1] + (1,)),
+    )
     dot = jnp.sum(q0 * q1, axis=-1, keepdims=True)
     q1 = jnp.where(dot < 0, -q1, q1)
     dot = jnp.abs(dot)

@@ -36,7 +36,30 @@ JOINT_NAMES: tuple[str, ...] = (
 NUM_JOINTS = len(JOINT_NAMES)
 JOINT_INDEX: dict[str, int] = {name: i for i, name in enumerate(JOINT_NAMES)}
 
-PARENTS: tuple[int, ...] = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
+PARENTS: tuple[int, ...] = (
+    -1,
+    0,
+    0,
+    0,
+    1,
+    2,
+    3,
+    4,
+    5,
+    6,
+    7,
+    8,
+    9,
+    9,
+    9,
+    12,
+    13,
+    14,
+    16,
+    17,
+    18,
+    19,
+)
 
 # Kinematic chains in the order the reference IK/FK loops visit them.
 KINEMATIC_CHAINS: tuple[tuple[int, ...], ...] = (
@@ -106,7 +129,8 @@ TARGET_BONE_LENGTHS = np.array(
 )
 TARGET_OFFSETS = RAW_OFFSETS * TARGET_BONE_LENGTHS[:, None]
 
-# Face joints in the order the notebook passes them: right hip, left hip, right shoulder, left shoulder.
+# Face joints in the order the notebook passes them: right hip, left hip, right shoulder,
+# left shoulder.
 FACE_JOINTS: tuple[int, int, int, int] = (2, 1, 17, 16)
 LEFT_FOOT_JOINTS: tuple[int, int] = (7, 10)  # left ankle, left foot
 RIGHT_FOOT_JOINTS: tuple[int, int] = (8, 11)  # right ankle, right foot
@@ -150,11 +174,6 @@ def rotation_parents(hierarchical: bool) -> tuple[int, ...]:
     for chain in KINEMATIC_CHAINS:
         frame[chain[1]] = 0
     return tuple(frame)
-
-
-def topological_order() -> tuple[int, ...]:
-    """Joints in an order where every parent comes before its children."""
-    return tuple(range(NUM_JOINTS))  # PARENTS[j] < j holds for this skeleton
 
 
 assert all(PARENTS[j] < j for j in range(1, NUM_JOINTS))

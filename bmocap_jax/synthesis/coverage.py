@@ -1,18 +1,6 @@
-"""Per-bone direction coverage of a synthetic set against a real one (paper, appendix "Per-Bone
-Coverage Statistics"; Fig. 3).
-
-For each of the 21 bones (`topology.BONES`) the direction of child minus parent, in the bone's
-coverage frame (`skeleton.bones.coverage_directions`: limb bones in their local prior frame,
-torso bones in the heading frame), is binned at 3 x 3 degrees into a 121 x 61 (theta, phi)
-histogram. With P the normalised synthetic histogram and Q the normalised real one:
-
-* JS divergence: 0.5 KL(P || M) + 0.5 KL(Q || M), M = (P + Q) / 2, natural log (max ln 2);
-* L1 total variation: 0.5 * sum |P - Q| (max 1);
-* expansion: |{P > 0 and Q = 0}| / max(|{Q > 0}|, 1).
-
-The table has one row per bone and a mean row. `density_figure` draws one bone like Fig. 3:
-the theta-phi density of both sets side by side with the 50% (solid) and 90% (dashed)
-highest-density contours. No file IO here.
+"""Per-bone direction coverage of a synthetic set against a real one (JS divergence, total
+variation, expansion over 3-degree theta-phi bins) and Fig. 3-style density figures; no file IO.
+See docs/synthesis.md#coverage-statistics.
 """
 
 from __future__ import annotations
@@ -92,11 +80,18 @@ class CoverageTable:
 
     @property
     def mean(self) -> dict[str, float]:
-        return {"js": float(self.js.mean()), "tv": float(self.tv.mean()), "expansion": float(self.expansion.mean())}
+        return {
+            "js": float(self.js.mean()),
+            "tv": float(self.tv.mean()),
+            "expansion": float(self.expansion.mean()),
+        }
 
     def rows(self) -> list[tuple[int, str, float, float, float]]:
         """(number, bone, JS, TV, expansion) per bone, numbered from 1 as the paper's table."""
-        return [(i + 1, b, float(j), float(t), float(e)) for i, (b, j, t, e) in enumerate(zip(self.bones, self.js, self.tv, self.expansion))]
+        return [
+            (i + 1, b, float(j), float(t), float(e))
+            for i, (b, j, t, e) in enumerate(zip(self.bones, self.js, self.tv, self.expansion))
+        ]
 
 
 def coverage_table(real_hist: np.ndarray, synthetic_hist: np.ndarray) -> CoverageTable:
@@ -115,7 +110,10 @@ def bone_index(name: str) -> int:
         return BONE_NAMES.index(name)
     if name in topo.JOINT_INDEX and topo.JOINT_INDEX[name] > 0:
         return topo.JOINT_INDEX[name] - 1
-    raise KeyError(f"unknown bone {name!r}; use 'parent->child' ({', '.join(BONE_NAMES[:2])}, ...) or a child joint name")
+    raise KeyError(
+        f"unknown bone {name!r}; use 'parent->child' ({', '.join(BONE_NAMES[:2])}, ...) "
+        "or a child joint name"
+    )
 
 
 def hdr_threshold(prob: np.ndarray, mass: float) -> float:
@@ -150,7 +148,9 @@ def density_figure(real_hist: np.ndarray, synthetic_hist: np.ndarray, bone: str,
     from matplotlib.figure import Figure
 
     k = bone_index(bone)
-    pair = [np.asarray(h[k] if np.ndim(h) == 3 else h, np.float64) for h in (real_hist, synthetic_hist)]
+    pair = [
+        np.asarray(h[k] if np.ndim(h) == 3 else h, np.float64) for h in (real_hist, synthetic_hist)
+    ]
     fig = Figure(figsize=(10, 3.6), constrained_layout=True)
     axes = fig.subplots(1, 2, sharey=True)
     theta = -180.0 + bones.BIN_DEG * (np.arange(bones.NUM_THETA_BINS) + 0.5)
@@ -158,28 +158,53 @@ def density_figure(real_hist: np.ndarray, synthetic_hist: np.ndarray, bone: str,
     for ax, h, label in zip(axes, pair, labels):
         p = smooth_density(_normalise(h), sigma_bins)
         shown = np.where(p > 1e-6, p, np.nan)
-        ax.imshow(shown.T, origin="lower", aspect="auto", cmap="magma_r", extent=(-180.0, 183.0, -90.0, 93.0))
+        ax.imshow(
+            shown.T,
+            origin="lower",
+            aspect="auto",
+            cmap="magma_r",
+            extent=(-180.0, 183.0, -90.0, 93.0),
+        )
         for mass, style in ((0.9, "dashed"), (0.5, "solid")):
             level = hdr_threshold(p, mass)
             if np.isfinite(level) and p.max() > level > 0:
-                ax.contour(theta, phi, p.T, levels=[level], colors="tab:blue", linestyles=style, linewidths=1.2)
+                ax.contour(
+                    theta,
+                    phi,
+                    p.T,
+                    levels=[level],
+                    colors="tab:blue",
+                    linestyles=style,
+                    linewidths=1.2,
+                )
         ax.set_title(f"{label} ({int(h.sum())} frames)")
         ax.set_xlabel("theta (deg)")
         ax.set_xlim(-180, 180)
         ax.set_ylim(-90, 90)
     axes[0].set_ylabel("phi (deg)")
-    fig.suptitle(f"{BONE_NAMES[k]}: direction density (solid: 50%, dashed: 90% highest-density region)")
+    fig.suptitle(
+        f"{BONE_NAMES[k]}: direction density (solid: 50%, dashed: 90% highest-density region)"
+    )
     return fig
 
 
 def format_markdown(table: CoverageTable, title: str = "Per-bone coverage") -> str:
     """The table as Markdown, percentages with two decimals, and a mean row."""
-    lines = [f"# {title}", "", f"Real frames: {table.real_frames}; synthetic frames: {table.synthetic_frames}.", "",
-             "| # | Bone | JS div. | L1 TV | Expansion |", "|---|---|---|---|---|"]
+    lines = [
+        f"# {title}",
+        "",
+        f"Real frames: {table.real_frames}; synthetic frames: {table.synthetic_frames}.",
+        "",
+        "| # | Bone | JS div. | L1 TV | Expansion |",
+        "|---|---|---|---|---|",
+    ]
     for i, b, j, t, e in table.rows():
         lines.append(f"| {i} | {b} | {100 * j:.2f}% | {100 * t:.2f}% | {100 * e:.2f}% |")
     m = table.mean
-    lines.append(f"| | **Mean** | **{100 * m['js']:.2f}%** | **{100 * m['tv']:.2f}%** | **{100 * m['expansion']:.2f}%** |")
+    lines.append(
+        f"| | **Mean** | **{100 * m['js']:.2f}%** | **{100 * m['tv']:.2f}%** | "
+        f"**{100 * m['expansion']:.2f}%** |"
+    )
     return "\n".join(lines) + "\n"
 
 

@@ -1,48 +1,6 @@
-"""Pose evolution (EvoSkeleton-style crossover, mutation and prior filtering) on HumanML3D poses.
-
-One generation, for a population of n poses (paper, appendix "Data Generation Implementation
-Details"; facts document sections 2 and 3):
-
-1. Selection: 2 * floor(F * n) distinct poses drawn uniformly without replacement (not
-   fitness-based); the first half are fathers, the second half mothers, paired in order.
-2. Crossover: per pair a subtree root drawn uniformly from `ROOTS`; the local directions of its
-   limb bones (`ROOT_BONES`) are swapped. Son = father's torso and local bones with the
-   mother's subtree; daughter = the mirror case. Each child is rebuilt on the **other** parent's
-   13 limb lengths (son: mother's; daughter: father's), keeping its base parent's torso joints.
-3. Mutation, only on swapped bones: per swapped bone one draw < MRL decides whether that bone is
-   mutated in both children; each child then rotates it about an axis drawn from the x/y/z axes
-   of the bone's local frame (`skeleton.bones`) by an angle ~ N(0, SDL^2) degrees (no clipping).
-4. Optional global rigid rotation (off by default, as in the paper): with probability MRG per
-   child, about the pelvis, axis drawn from world x/y/z (HumanML3D, Y up), angle ~ N(0, SDG^2)
-   degrees. (EvoSkeleton ignores SDG and uses 60; here SDG is used.)
-5. Ground: each child is shifted along HumanML3D y (index 1, the vertical axis) so that its
-   lowest joint sits at a height ~ N(ground_mean, ground_std^2) metres. Default N(0, 0): the
-   HumanML3D floor convention (the released clips have min y = 0). EvoSkeleton's N(20, 3^2) mm
-   is `ground_mean=0.02, ground_std=0.003`.
-6. Filter: a child is dropped only if its score (valid bones among B0..B12, `synthesis.prior`;
-   computed from the child's local directions, which are exactly what the prior bins, as
-   EvoSkeleton does, `prior.check_local`) is below Th **and** below the score of its base parent (the parent whose torso and
-   non-swapped bones it carries: father for the son, mother for the daughter).
-7. Merge (Mer on): survivors are appended to the population; Mer off: they replace it.
-
-Choices the paper leaves open, made here: the upper-spine root also swaps the head (B0) when
-`spine_swaps_head` (default True; the paper counts the head among the 13 exchangeable bones,
-EvoSkeleton's thorax root leaves it out); hip/knee/shoulder roots swap their chain down to the
-end effector (`ROOT_BONES`); populations with floor(F * n) = 0 simply stop growing (EvoSkeleton
-crashes); largefiles groups are given by the caller as one id per pose and each group is its own
-population (own selection, merge and G generations), the outputs concatenated in sorted group
-order.
-
-Implementation: the population lives in fixed-capacity buffers with a count. One generation is
-ONE jitted call (`STEP`) over up to GROUP_BATCH groups (padded with empty groups to a power of
-two), compiled once per (groups per call, capacity, pair chunk); capacities are powers of two
-that grow only when the next generation could overflow them (or one fixed `capacity`), so a
-run compiles a handful of shapes, never once per generation, and numeric settings (MRL, SDL,
-Th, Mer, ground, seed, G) are traced values that never recompile. Inside a call, pairs are
-processed in chunks by a while loop over only the chunks that hold active pairs, each chunk a
-sequential map over blocks of BLOCK pairs. Every random draw derives from the key by `fold_in`:
-evolution stream -> group ordinal -> generation -> (selection: slot index | pairs: pair
-index), so results are bit-identical for any chunk size, capacity bucket or grouping of calls.
+"""Pose evolution on HumanML3D poses: EvoSkeleton-style selection, crossover, mutation, grounding
+and prior filtering over G generations, per largefiles group; one jitted call per generation,
+bit-identical for a seed whatever the batching. See docs/synthesis.md#the-evolution.
 """
 
 from __future__ import annotations
@@ -112,7 +70,9 @@ class EvolutionParams:
     spine_swaps_head: bool = True
     collar_rule: str = "valid"  # see synthesis.prior
     head_bone: str = "neck"
-    pair_chunk: int = 1024  # pairs per loop step (rounded up to a multiple of BLOCK): memory/speed only
+    pair_chunk: int = (
+        1024  # pairs per loop step (rounded up to a multiple of BLOCK): memory/speed only
+    )
 
     def __post_init__(self) -> None:
         if self.generations < 0:
@@ -123,7 +83,9 @@ class EvolutionParams:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if not 0 <= self.threshold <= prior_lib.MAX_SCORE:
-            raise ConfigError(f"threshold Th must be in 0..{prior_lib.MAX_SCORE}, got {self.threshold}")
+            raise ConfigError(
+                f"threshold Th must be in 0..{prior_lib.MAX_SCORE}, got {self.threshold}"
+            )
         if self.collar_rule not in prior_lib.COLLAR_RULES:
             raise ConfigError(f"collar_rule must be one of {prior_lib.COLLAR_RULES}")
         if self.head_bone not in prior_lib.HEAD_BONES:
@@ -226,7 +188,9 @@ class EvolutionResult:
     initial poses come first (input order), then each generation's survivors."""
 
     poses: np.ndarray  # (M, 22, 3) float32
-    parent_index: np.ndarray  # (M,) row of the base parent in `poses`; -1 for initial poses (and for Mer off)
+    parent_index: (
+        np.ndarray
+    )  # (M,) row of the base parent in `poses`; -1 for initial poses (and for Mer off)
     generation: np.ndarray  # (M,)
     score: np.ndarray  # (M,) 0..13
     group: np.ndarray  # (M,) group ordinal (index into `group_ids`)
@@ -275,8 +239,14 @@ def pair_draws(key: Array) -> PairDraws:
     nrm = np.float32(np.sqrt(2.0)) * jax.lax.erf_inv(u)
     nb = bones.NUM_LIMB_BONES
     return PairDraws(
-        root=uni[0], apply=uni[1 : 1 + nb], axis=uni[14:40].reshape(2, nb), angle=nrm[40:66].reshape(2, nb),
-        global_apply=uni[66:68], global_axis=uni[68:70], global_angle=nrm[70:72], ground=nrm[72:74],
+        root=uni[0],
+        apply=uni[1 : 1 + nb],
+        axis=uni[14:40].reshape(2, nb),
+        angle=nrm[40:66].reshape(2, nb),
+        global_apply=uni[66:68],
+        global_axis=uni[68:70],
+        global_angle=nrm[70:72],
+        ground=nrm[72:74],
     )
 
 
@@ -352,13 +322,17 @@ def make_children(
     swap = jnp.asarray(params.root_masks)[root]
     son, daughter = crossover(fd, md, swap)
     apply, axis, angle = mutation_from_draws(draws, swap, params)
-    dirs = jnp.stack([mutate(son, apply, axis[0], angle[0]), mutate(daughter, apply, axis[1], angle[1])])
+    dirs = jnp.stack(
+        [mutate(son, apply, axis[0], angle[0]), mutate(daughter, apply, axis[1], angle[1])]
+    )
     lengths = jnp.stack([ml, fl])
     torso = jnp.stack([ft, mt])
     joints = bones.to_global(dirs, lengths, torso, spec)
     out = []
     for c in range(2):
-        j = global_rotation(joints[c], draws.global_apply[c], draws.global_axis[c], draws.global_angle[c], params)
+        j = global_rotation(
+            joints[c], draws.global_apply[c], draws.global_axis[c], draws.global_angle[c], params
+        )
         out.append(place_on_ground(j, draws.ground[c], params))
     return jnp.stack(out), dirs, lengths, root
 
@@ -394,17 +368,25 @@ def _pair_outputs(prior, params: StepParams, pop: Population, order, num_pairs, 
     def parent(s):
         return pop.directions[s], pop.lengths[s], bones.torso_of(pop.joints[s])
 
-    joints, dirs, lengths, _ = make_children(jax.random.fold_in(pair_key, i), parent(f), parent(m), params, spec)
-    if params.head_bone == "neck":  # the local directions are what the prior bins: no rebuild needed
+    joints, dirs, lengths, _ = make_children(
+        jax.random.fold_in(pair_key, i), parent(f), parent(m), params, spec
+    )
+    if (
+        params.head_bone == "neck"
+    ):  # the local directions are what the prior bins: no rebuild needed
         score = jax.vmap(lambda d: prior_lib.score_local(prior, d, params.collar_rule))(dirs)
     else:
-        score = jax.vmap(lambda j: prior_lib.score_single(prior, j, params.collar_rule, params.head_bone))(joints)
+        score = jax.vmap(
+            lambda j: prior_lib.score_single(prior, j, params.collar_rule, params.head_bone)
+        )(joints)
     parent_slot = jnp.stack([f, m])
     keep = jnp.logical_and(active, keep_child(score, pop.score[parent_slot], params.threshold))
     return joints, dirs, lengths, score, parent_slot, keep
 
 
-def _generation(prior, params: StepParams, pairs_table, group_key, gen, pop: Population, *, max_pairs, chunk):
+def _generation(
+    prior, params: StepParams, pairs_table, group_key, gen, pop: Population, *, max_pairs, chunk
+):
     """One generation for one group -> (new population, (candidates, kept))."""
     capacity = pop.score.shape[0]
     gen_key = jax.random.fold_in(group_key, gen)
@@ -433,7 +415,8 @@ def _generation(prior, params: StepParams, pairs_table, group_key, gen, pop: Pop
         outs = jax.lax.map(block_fn, index)  # the per-pair code is always compiled for BLOCK pairs
         outs = [o.reshape((chunk,) + o.shape[2:]) for o in outs]
         bufs = tuple(
-            jax.lax.dynamic_update_slice_in_dim(b, o.astype(b.dtype), start, axis=0) for b, o in zip(bufs, outs)
+            jax.lax.dynamic_update_slice_in_dim(b, o.astype(b.dtype), start, axis=0)
+            for b, o in zip(bufs, outs)
         )
         return c + 1, bufs
 
@@ -441,7 +424,9 @@ def _generation(prior, params: StepParams, pairs_table, group_key, gen, pop: Pop
         lambda s: s[0] < num_chunks, body, (jnp.int32(0), buffers)
     )
     flat = lambda x: x.reshape((2 * padded,) + x.shape[2:])
-    joints, dirs, lengths, score, parent_slot, keep = map(flat, (joints, dirs, lengths, score, parent_slot, keep))
+    joints, dirs, lengths, score, parent_slot, keep = map(
+        flat, (joints, dirs, lengths, score, parent_slot, keep)
+    )
     kept = jnp.sum(keep.astype(jnp.int32))
     base = jnp.where(params.merge, pop.count, 0)
     pos = jnp.where(keep, base + jnp.cumsum(keep.astype(jnp.int32)) - 1, capacity)
@@ -523,8 +508,14 @@ def initial_state(prior, poses: np.ndarray, collar_rule: str = "valid", head_bon
         if part.shape[0] == 0:
             part = np.zeros((1,) + poses.shape[1:], np.float32)
         m = part.shape[0]
-        full = np.concatenate([part, np.broadcast_to(part[:1], (step - m,) + part.shape[1:])]) if m < step else part
-        out = _initial_blocks(prior, full.reshape((INITIAL_BLOCKS, BLOCK) + poses.shape[1:]), collar_rule, head_bone)
+        full = (
+            np.concatenate([part, np.broadcast_to(part[:1], (step - m,) + part.shape[1:])])
+            if m < step
+            else part
+        )
+        out = _initial_blocks(
+            prior, full.reshape((INITIAL_BLOCKS, BLOCK) + poses.shape[1:]), collar_rule, head_bone
+        )
         outs.append([np.asarray(o).reshape((step,) + o.shape[2:])[:m] for o in out])
     return [np.concatenate(parts)[:n] for parts in zip(*outs)]
 
@@ -544,7 +535,12 @@ def _empty_population(capacity: int) -> Population:
 def _fill(capacity: int, joints, dirs, lengths, score) -> Population:
     pop = _empty_population(capacity)
     n = joints.shape[0]
-    pop.joints[:n], pop.directions[:n], pop.lengths[:n], pop.score[:n] = joints, dirs, lengths, score
+    pop.joints[:n], pop.directions[:n], pop.lengths[:n], pop.score[:n] = (
+        joints,
+        dirs,
+        lengths,
+        score,
+    )
     return pop.replace(count=np.int32(n))
 
 
@@ -591,7 +587,10 @@ def evolve(
     distinct (groups per call, capacity, pair chunk); results never depend on any of them.
     """
     if prior is None:
-        raise ConfigError("evolve needs a PosePrior (data.pose_prior.load_pose_prior or fallback_prior)")
+        raise ConfigError(
+            "evolve needs a PosePrior "
+            "(stages.pose_prior.load_pose_prior or synthesis.prior.fallback_prior)"
+        )
     poses = _check_poses(poses)
     key = rng.root_key(params.seed) if key is None else key
     base_key = rng.stream_key(key, "evolution")
@@ -603,7 +602,9 @@ def evolve(
         bound = population_bound(len(idx), params)
         if capacity is not None and capacity < bound:
             raise ConfigError(f"capacity {capacity} is below the bound {bound} of group {ids[g]!r}")
-        buckets.setdefault(capacity or capacity_bucket(bound), []).append(g)  # groups of similar final size
+        buckets.setdefault(capacity or capacity_bucket(bound), []).append(
+            g
+        )  # groups of similar final size
     traced = step_params(params)
     finals: dict[int, Population] = {}
     pop_hist = np.zeros((len(ids), params.generations + 1), np.int64)
@@ -645,7 +646,12 @@ def _grow(pop: Population, capacity: int) -> Population:
         widths = [(0, 0), (0, capacity - x.shape[1])] + [(0, 0)] * (x.ndim - 2)
         return jnp.pad(x, widths)
 
-    return pop.replace(**{f: pad(getattr(pop, f)) for f in ("joints", "directions", "lengths", "score", "parent", "generation")})
+    return pop.replace(
+        **{
+            f: pad(getattr(pop, f))
+            for f in ("joints", "directions", "lengths", "score", "parent", "generation")
+        }
+    )
 
 
 def _evolve_groups(prior, params, traced, base_key, part, batch, fixed_capacity, data, hists, bar,
@@ -660,7 +666,10 @@ def _evolve_groups(prior, params, traced, base_key, part, batch, fixed_capacity,
     pop_hist, cand_hist, kept_hist = hists
     counts = np.array([len(members[g]) for g in part] + [0] * (batch - len(part)))
     size = fixed_capacity or capacity_bucket(next_generation_need(counts, params.fraction))
-    pops = [_fill(size, poses[members[g]], dirs[members[g]], lengths[members[g]], score[members[g]]) for g in part]
+    pops = [
+        _fill(size, poses[members[g]], dirs[members[g]], lengths[members[g]], score[members[g]])
+        for g in part
+    ]
     pops += [_empty_population(size)] * (batch - len(part))  # empty groups make no pairs
     pop = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *pops)
     ids_for_keys = list(part) if key_ids is None else [int(key_ids[g]) for g in part]
@@ -676,7 +685,9 @@ def _evolve_groups(prior, params, traced, base_key, part, batch, fixed_capacity,
         table = pairs_per_size(params.fraction, size)
         max_pairs = max(int(table[-1]), 1)
         chunk = BLOCK * min(-(-params.pair_chunk // BLOCK), -(-max_pairs // BLOCK))
-        pop, (cand, kept) = STEP(prior, traced, table, group_keys, np.int32(gen), pop, max_pairs=max_pairs, chunk=chunk)
+        pop, (cand, kept) = STEP(
+            prior, traced, table, group_keys, np.int32(gen), pop, max_pairs=max_pairs, chunk=chunk
+        )
         counts = np.asarray(pop.count)
         cand_hist[part, gen - 1] = np.asarray(cand)[real]
         kept_hist[part, gen - 1] = np.asarray(kept)[real]

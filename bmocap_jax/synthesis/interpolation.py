@@ -1,21 +1,5 @@
-"""Pose-to-motion conversion: pair poses by halves, IK -> SLERP -> FK (paper, appendix
-"Interpolation").
-
-* Pairing (`pair_by_halves`): a group's n poses are split into a first half of ceil(n / 2) and
-  a second half of floor(n / 2), paired in order; if n is odd the (smaller) second half is
-  padded with the group's first pose.
-* Rotations: per-joint quaternions by `skeleton.kinematics.inverse_kinematics` (swing-only, the
-  HumanML3D IK), with a per-pose root rotation from the body's heading: the rotation about Y
-  that takes the forward direction (up x across, across from hips plus shoulders) onto +Z, as
-  HumanML3D's IK builds it. `hierarchical=False` (default) uses the reference frame parents
-  (arm chains relative to the root, as the released data); True makes them relative to spine3.
-* Interpolation: SLERP (`rotations.slerp`, shorter arc) of every joint's local quaternion,
-  root included, at t = k / (T - 1), k = 0..T-1, T = 65 by default.
-* Reconstruction: FK with the **first** pose's bone lengths (offsets = RAW_OFFSETS * length)
-  and the root (pelvis) position fixed to the first pose's for all frames.
-
-Frame 0 reproduces the start pose; frame T-1 has the end pose's bone directions on the start
-pose's bone lengths and root position. The root stays still: the trajectory is recovered later.
+"""Pose-to-motion conversion: pair a group's poses by halves, then IK -> SLERP -> FK over 65 frames
+with the root fixed at the first pose. See docs/synthesis.md#from-poses-to-motions-interpolation.
 """
 
 from __future__ import annotations
@@ -62,10 +46,14 @@ def root_rotation(joints: Array) -> Array:
 
 def pose_rotations(joints: Array, hierarchical: bool = False) -> Array:
     """(..., 22, 3) -> (..., 22, 4) local quaternions (entry 0 = root rotation)."""
-    return kin.inverse_kinematics(joints, root_rotation(joints), topo.rotation_parents(hierarchical))
+    return kin.inverse_kinematics(
+        joints, root_rotation(joints), topo.rotation_parents(hierarchical)
+    )
 
 
-def _interpolate_one(q0: Array, q1: Array, start: Array, num_frames: int, hierarchical: bool) -> Array:
+def _interpolate_one(
+    q0: Array, q1: Array, start: Array, num_frames: int, hierarchical: bool
+) -> Array:
     """Local rotations (22, 4) of both poses and the start pose -> (num_frames, 22, 3)."""
     t = jnp.linspace(0.0, 1.0, num_frames, dtype=start.dtype)
     q = rot.slerp(
@@ -77,7 +65,9 @@ def _interpolate_one(q0: Array, q1: Array, start: Array, num_frames: int, hierar
     offsets = jnp.asarray(topo.RAW_OFFSETS, start.dtype) * lengths[:, None]
     root = jnp.broadcast_to(start[0], (num_frames, 3))
     # FK with matrices: the same rotations, a much smaller compiled program than quaternion FK.
-    return kin.forward_kinematics_matrices(rot.quat_to_matrix(q), root, offsets, topo.rotation_parents(hierarchical))
+    return kin.forward_kinematics_matrices(
+        rot.quat_to_matrix(q), root, offsets, topo.rotation_parents(hierarchical)
+    )
 
 
 @partial(jax.jit, static_argnames=("num_frames", "hierarchical"))
@@ -88,7 +78,9 @@ def _interpolate_batch(start: Array, end: Array, num_frames: int, hierarchical: 
     return jax.vmap(fn)(q[:p], q[p:], start)
 
 
-def interpolate_pairs(start: Array, end: Array, num_frames: int = NUM_FRAMES, hierarchical: bool = False) -> Array:
+def interpolate_pairs(
+    start: Array, end: Array, num_frames: int = NUM_FRAMES, hierarchical: bool = False
+) -> Array:
     """(P, 22, 3) start and end poses -> (P, num_frames, 22, 3) motions (jitted, vmapped over
     pairs; P is padded to a power of two >= 64 so that few sizes are compiled)."""
     start = jnp.asarray(start, jnp.float32)
@@ -110,5 +102,7 @@ def interpolate_poses(poses, groups=None, num_frames: int = NUM_FRAMES, hierarch
     pairs = pairs_for_groups(groups)
     if len(pairs) == 0:
         return np.zeros((0, num_frames, topo.NUM_JOINTS, 3), np.float32), pairs
-    motions = interpolate_pairs(poses[pairs[:, 0]], poses[pairs[:, 1]], num_frames=num_frames, hierarchical=hierarchical)
+    motions = interpolate_pairs(
+        poses[pairs[:, 0]], poses[pairs[:, 1]], num_frames=num_frames, hierarchical=hierarchical
+    )
     return np.asarray(motions), pairs

@@ -1,25 +1,6 @@
-"""Poses -> evolution -> filtering -> SLERP motions -> trajectory -> 263-dim features.
-
-The one place that strings the synthesis stages together (no file IO; `data/synthetic.py` is the
-sharded, resumable driver around it):
-
-1. Source poses: frames of each source clip (a largefiles group), evenly spaced, as many as
-   the requested scale needs (`source_frames`).
-2. Evolution (`synthesis.evolution.evolve`, largefiles mode: one population per clip).
-3. Each clip's final population is cut to the 2 x (motions wanted) poses it needs (a seeded,
-   order-keeping subset), split in halves and paired in order (`interpolation.pair_by_halves`).
-4. IK -> SLERP -> FK over 65 frames (`interpolation.interpolate_pairs`): pelvis-centred motions
-   whose root stays at the first pose.
-5. Encoding with the 263-dim codec, then trajectory recovery: the model predicts the root's
-   planar velocity from the body features (the driver keeps the encoded yaw rate, which the body's
-   own heading already fixes exactly for a pelvis-centred motion); the root height is always kept
-   from the body (ric heights are absolute, so another root height would detach the pelvis).
-6. The recovered features are decoded to global joints and encoded again, so that every group
-   (local velocities, foot contacts, headings) is consistent with the new trajectory:
-   65 frames give 64 feature rows, as HumanML3D's T frames give T-1 rows.
-
-Scale: a multiplier M asks for M x (the clip's feature rows) synthetic rows per clip, i.e.
-ceil(M x rows / 64) motions.
+"""Poses -> evolution -> filtering -> SLERP motions -> trajectory -> 263-dim features: the one
+place that strings the synthesis stages together (no file IO; `stages/synth.py` is the sharded,
+resumable driver around it). See docs/synthesis.md#the-synthesis-pipeline.
 """
 
 from __future__ import annotations
@@ -36,7 +17,9 @@ from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.synthesis import interpolation
 from bmocap_jax.synthesis.evolution import EvolutionParams, EvolutionResult, evolve
 
-RecoverFn = Callable[[np.ndarray], np.ndarray]  # (B, T, 263) features -> same with the root replaced
+RecoverFn = Callable[
+    [np.ndarray], np.ndarray
+]  # (B, T, 263) features -> same with the root replaced
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +54,9 @@ class PairedPoses:
     end_row: np.ndarray  # (P,)
 
 
-def pair_population(result: EvolutionResult, wanted: np.ndarray, key: jax.Array, key_ids: np.ndarray) -> PairedPoses:
+def pair_population(
+    result: EvolutionResult, wanted: np.ndarray, key: jax.Array, key_ids: np.ndarray
+) -> PairedPoses:
     """Per group: keep 2 x wanted[g] poses (a seeded subset in population order, all of them if
     there are fewer), split in halves and pair in order."""
     starts, ends, groups = [], [], []
@@ -79,7 +64,9 @@ def pair_population(result: EvolutionResult, wanted: np.ndarray, key: jax.Array,
         rows = np.flatnonzero(result.group == g)
         need = 2 * int(wanted[g])
         if len(rows) > need:
-            perm = np.asarray(jax.random.permutation(jax.random.fold_in(key, int(key_ids[g])), len(rows)))
+            perm = np.asarray(
+                jax.random.permutation(jax.random.fold_in(key, int(key_ids[g])), len(rows))
+            )
             rows = np.sort(rows[perm[:need]])
         pairs = rows[interpolation.pair_by_halves(len(rows))]
         starts.append(pairs[:, 0])
@@ -87,8 +74,13 @@ def pair_population(result: EvolutionResult, wanted: np.ndarray, key: jax.Array,
         groups.append(np.full(len(pairs), g))
     start_row = np.concatenate(starts) if starts else np.zeros(0, np.int64)
     end_row = np.concatenate(ends) if ends else np.zeros(0, np.int64)
-    return PairedPoses(result.poses[start_row], result.poses[end_row],
-                       np.concatenate(groups) if groups else np.zeros(0, np.int64), start_row, end_row)
+    return PairedPoses(
+        result.poses[start_row],
+        result.poses[end_row],
+        np.concatenate(groups) if groups else np.zeros(0, np.int64),
+        start_row,
+        end_row,
+    )
 
 
 def _bucket(p: int) -> int:
@@ -115,7 +107,9 @@ def encode_motions(motions: np.ndarray, mode: str) -> np.ndarray:
     return np.asarray(feats)[:p]
 
 
-def features_with_trajectory(features: np.ndarray, recover: RecoverFn | None, mode: str) -> np.ndarray:
+def features_with_trajectory(
+    features: np.ndarray, recover: RecoverFn | None, mode: str
+) -> np.ndarray:
     """Replace root features by the model's (`recover` decides which; the height is always kept),
     then re-encode the decoded
     motion so every feature group agrees with the new trajectory. Without a model the root
@@ -154,7 +148,11 @@ def synthesize(
     result = evolve(key, poses, evolution, prior, groups=groups, key_ids=ids)
     wanted = np.array([motions_wanted(j.shape[0] - 1, params) for j in clip_joints])
     paired = pair_population(result, wanted, rng.stream_key(key, "data"), ids)
-    motions = np.asarray(interpolation.interpolate_pairs(paired.start, paired.end, params.frames, params.hierarchical))
+    motions = np.asarray(
+        interpolation.interpolate_pairs(
+            paired.start, paired.end, params.frames, params.hierarchical
+        )
+    )
     features = features_with_trajectory(encode_motions(motions, params.mode), recover, params.mode)
     new_joints = np.asarray(codec.decode(_pad_batch(features)))[: features.shape[0]]
     return {

@@ -1,49 +1,8 @@
-"""The Akhter & Black (CVPR 2015) pose-conditioned joint-angle prior, as pure jnp.
-
-Two checks share one immutable table pytree, `PosePrior`:
-
-1. `check_akhter17`: the ORIGINAL check (`isvalid` of the released MATLAB code) on the prior's
-   own 17-joint skeleton, a pose (17, 3) with one row per joint in the prior's order
-   (0 belly/root, 1 neck hub, 2-4 R shoulder/elbow/wrist, 5-7 L shoulder/elbow/wrist, 8 head,
-   9-12 R hip/knee/ankle/foot, 13-16 L hip/knee/ankle/foot). Output: 16 flags, one per bone of
-   `EDGES`. Rules (see the facts document, section 1):
-
-   * bone vector = parent joint minus child joint;
-   * torso bones 0, 1, 4, 8, 12 are always valid;
-   * first-level bones (R/L upper arm, head, R/L thigh; model cells 0, 2, 4, 5, 8) are
-     expressed in a torso frame (shoulder vector for the arms and the head, hip vector for the
-     thighs, back-bone = belly - neck) and valid iff their (theta, phi) bin is occupied;
-   * second-level bones (forearms, shins, and the feet, which hang off the shins; cells 1, 3, 6,
-     7, 9, 10) are expressed in a child frame built on the frame of the previous model cell
-     (so each foot is built on its shin's frame: the chained foot frame) and tested against the
-     separating plane and 2D bounds stored at the **parent** bone's bin: invalid if the plane
-     is missing (NaN), if n.b + d > 0, or if the projection leaves the inclusive bounds;
-   * bins by floor: floor((theta_deg + 180) / 3), floor((phi_deg + 90) / 3);
-   * a NaN foot (the readme allows "no feet") is valid unless the shin's plane is NaN, exactly
-     as the MATLAB code behaves; a bone whose parent direction is not finite is invalid.
-
-   The check is invariant to rotation, uniform scale and translation, and not to reflection.
-
-2. `check_humanml22`: the adapter the paper describes, for HumanML3D (22, 3) joints, giving 13
-   flags for the exchangeable bones B0..B12 (`bones.LIMB_BONES`) and a validity score 0..13.
-   Mapping choices (the paper leaves them open; see docs/synthesis.md):
-
-   * coordinates: HumanML3D (x, y, z) -> prior (x, z, y) (`bones.REFLECT`), the determinant -1
-     map EvoSkeleton also uses; any other axis swap gives the same flags;
-   * joints (prior <- HumanML3D): belly <- pelvis 0, hub <- spine3 9, R shoulder/elbow/wrist <-
-     17/19/21, L <- 16/18/20, R hip/knee/ankle/foot <- 2/5/8/11, L <- 1/4/7/10 (labels kept);
-   * head: `head_bone="neck"` (default) tests the paper's neck->head bone, placing the prior's
-     head joint at spine3 + (head - neck); `"spine3"` tests spine3->head, the prior's own layout;
-   * the three torso frames are those of `bones` (F_up, F_low, and F_col for the collars);
-   * B1/B4 (collar->shoulder) have no table in the prior: `collar_rule="valid"` (default)
-     counts them valid; `"occupancy"` tests them in F_col against the upper-arm masks (cell 0
-     for the right, cell 2 for the left);
-   * flag order B0..B12 <- prior bones 7, (B1), 2, 3, (B4), 5, 6, 9, 10, 11, 13, 14, 15.
-
-All checks are jitted and vmapped over any leading batch axes (batches are padded to
-power-of-two buckets so that only a few sizes are ever compiled). `fallback_prior()` builds a
-documented stand-in with the same layout for machines without the .mat files; it is never used
-unless asked for by name.
+"""The Akhter & Black (CVPR 2015) pose-conditioned joint-angle prior, as pure jnp: the original
+17-joint check (`check_akhter17`), the HumanML3D-22 adapter (`check_humanml22`: 13 bone flags,
+a score 0..13) and the fallback prior, sharing one table pytree `PosePrior`. Rules and mapping
+choices: docs/synthesis.md#the-17-joint-check-as-released and
+docs/synthesis.md#the-humanml3d-22-adapter-mapping-choices.
 """
 
 from __future__ import annotations
@@ -224,7 +183,9 @@ def fallback_prior() -> PosePrior:
         occupancy[k] = occ
     planes, e2, bnd = {}, {}, {}
     for k, max_bend in FALLBACK_MAX_BEND.items():
-        planes[k] = np.broadcast_to(np.array([-1.0, 0.0, 0.0, np.cos(np.radians(max_bend))]), GRID + (4,))
+        planes[k] = np.broadcast_to(
+            np.array([-1.0, 0.0, 0.0, np.cos(np.radians(max_bend))]), GRID + (4,)
+        )
         e2[k] = np.broadcast_to(np.array([0.0, 1.0, 0.0]), GRID + (3,))
         bnd[k] = np.broadcast_to(np.array([-1.0, 1.0, -1.0, 1.0]), GRID + (4,))
     static = np.tile(np.array([0.0, 1.0, 0.0]), (16, 1))
@@ -283,9 +244,16 @@ def _check17(prior: PosePrior, pose: Array) -> Array:
     first_frames = jnp.stack([torso_of_cell(k) for k in _FIRST])
     prev_a = jnp.stack([torso_of_cell(k - 1) for k in _STAGE_A])
     par_a = np.array([PARENT_BONES[k] for k in _STAGE_A])
-    frames_a = bones.child_frame(prev_a, _unit(bvec[par_a]), prior.static_bones[par_a], prior.helper)
+    frames_a = bones.child_frame(
+        prev_a, _unit(bvec[par_a]), prior.static_bones[par_a], prior.helper
+    )
     par_b = np.array([PARENT_BONES[k] for k in _STAGE_B])
-    frames_b = bones.child_frame(frames_a[np.array(_STAGE_B_PREV)], _unit(bvec[par_b]), prior.static_bones[par_b], prior.helper)
+    frames_b = bones.child_frame(
+        frames_a[np.array(_STAGE_B_PREV)],
+        _unit(bvec[par_b]),
+        prior.static_bones[par_b],
+        prior.helper,
+    )
     frames = jnp.concatenate([first_frames, frames_a, frames_b])  # (11, 3, 3), _BIN_ORDER
     tested = np.array([CHILD_BONES[k] for k in _BIN_ORDER])
     local = _unit(bones.matTvec(frames, bvec[tested]))
@@ -294,7 +262,12 @@ def _check17(prior: PosePrior, pose: Array) -> Array:
     first_ok = finite[:nf] & prior.occupancy[jnp.asarray(_FIRST), tb[:nf], pb[:nf]]
     position = {CHILD_BONES[k]: i for i, k in enumerate(_BIN_ORDER)}
     parent_pos = jnp.asarray([position[PARENT_BONES[k]] for k in _SECOND])
-    second_ok = _second_level_ok(prior, jnp.asarray(_SECOND), local[nf:], (tb[parent_pos], pb[parent_pos], finite[parent_pos]))
+    second_ok = _second_level_ok(
+        prior,
+        jnp.asarray(_SECOND),
+        local[nf:],
+        (tb[parent_pos], pb[parent_pos], finite[parent_pos]),
+    )
     flags = jnp.ones(NUM_PRIOR_BONES, bool)
     flags = flags.at[tested[:nf]].set(first_ok)
     return flags.at[tested[nf:]].set(second_ok)
@@ -316,9 +289,15 @@ def _bucketed(jitted, x, core: int, **static) -> Array:
     flat = x.reshape((-1,) + x.shape[x.ndim - core :])
     n = flat.shape[0]
     if n == 0:
-        return jitted(jnp.zeros((1,) + flat.shape[1:], jnp.float32), **static)[:0].reshape(lead + (-1,))
+        return jitted(jnp.zeros((1,) + flat.shape[1:], jnp.float32), **static)[:0].reshape(
+            lead + (-1,)
+        )
     size = bucket_size(n)
-    padded = jnp.concatenate([flat, jnp.broadcast_to(flat[:1], (size - n,) + flat.shape[1:])]) if size > n else flat
+    padded = (
+        jnp.concatenate([flat, jnp.broadcast_to(flat[:1], (size - n,) + flat.shape[1:])])
+        if size > n
+        else flat
+    )
     out = jitted(padded, **static)[:n]
     return out.reshape(lead + out.shape[1:])
 
@@ -335,11 +314,6 @@ def check_akhter17(prior: PosePrior, poses: Array) -> Array:
     other traced code use the per-pose `check_pose17`.
     """
     return _bucketed(partial(_check17_batch, prior), poses, 2)
-
-
-def check_pose17(prior: PosePrior, pose: Array) -> Array:
-    """Unjitted per-pose check (17, 3) -> (16,) bool, for use inside other traced functions."""
-    return _check17(prior, pose)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -383,17 +357,23 @@ def _check22_batch(prior: PosePrior, joints: Array, collar_rule: str, head_bone:
     return jax.vmap(partial(_check22, prior, collar_rule=collar_rule, head_bone=head_bone))(joints)
 
 
-def check_humanml22(prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck") -> Array:
+def check_humanml22(
+    prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck"
+) -> Array:
     """(..., 22, 3) HumanML3D joints -> (..., 13) bool flags for B0..B12 (jitted, vmapped,
     bucketed like `check_akhter17`; per pose inside traced code: `score_single`)."""
     if collar_rule not in COLLAR_RULES:
         raise ValueError(f"collar_rule must be one of {COLLAR_RULES}, got {collar_rule!r}")
     if head_bone not in HEAD_BONES:
         raise ValueError(f"head_bone must be one of {HEAD_BONES}, got {head_bone!r}")
-    return _bucketed(partial(_check22_batch, prior), joints, 2, collar_rule=collar_rule, head_bone=head_bone)
+    return _bucketed(
+        partial(_check22_batch, prior), joints, 2, collar_rule=collar_rule, head_bone=head_bone
+    )
 
 
-def validity_score(prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck") -> Array:
+def validity_score(
+    prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck"
+) -> Array:
     """(..., 22, 3) -> (...,) int32: number of valid bones among B0..B12 (0..13)."""
     flags = check_humanml22(prior, joints, collar_rule=collar_rule, head_bone=head_bone)
     return jnp.sum(flags.astype(jnp.int32), axis=-1)
@@ -423,12 +403,16 @@ def check_local(prior: PosePrior, directions: Array, collar_rule: str = "valid")
     parents = np.array([LIMB_PARENT[b] for b in second])
     flags = jnp.ones(bones.NUM_LIMB_BONES, bool)
     flags = flags.at[first].set(finite[first] & prior.occupancy[cells_first, tb[first], pb[first]])
-    ok = _second_level_ok(prior, cells_second, directions[second], (tb[parents], pb[parents], finite[parents]))
+    ok = _second_level_ok(
+        prior, cells_second, directions[second], (tb[parents], pb[parents], finite[parents])
+    )
     flags = flags.at[second].set(ok)
     if collar_rule == "occupancy":
         collars = np.array(sorted(COLLAR_CELLS))
         cells = np.array([COLLAR_CELLS[b] for b in collars])
-        flags = flags.at[collars].set(finite[collars] & prior.occupancy[cells, tb[collars], pb[collars]])
+        flags = flags.at[collars].set(
+            finite[collars] & prior.occupancy[cells, tb[collars], pb[collars]]
+        )
     return flags
 
 
@@ -437,11 +421,15 @@ def score_local(prior: PosePrior, directions: Array, collar_rule: str = "valid")
     return jnp.sum(check_local(prior, directions, collar_rule).astype(jnp.int32))
 
 
-def score_single(prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck") -> Array:
+def score_single(
+    prior: PosePrior, joints: Array, collar_rule: str = "valid", head_bone: str = "neck"
+) -> Array:
     """Unjitted per-pose score (22, 3) -> () int32, for use inside other traced functions."""
     return jnp.sum(_check22(prior, joints, collar_rule, head_bone).astype(jnp.int32))
 
 
 def score_histogram(scores: np.ndarray) -> np.ndarray:
     """(N,) scores -> (14,) counts of 0..13."""
-    return np.bincount(np.asarray(scores, np.int64).ravel(), minlength=MAX_SCORE + 1)[: MAX_SCORE + 1]
+    return np.bincount(np.asarray(scores, np.int64).ravel(), minlength=MAX_SCORE + 1)[
+        : MAX_SCORE + 1
+    ]

@@ -1,35 +1,12 @@
-"""Trajectory recovery (paper, Methods "Trajectory Recovery"): body features -> root features.
-
-A motion row is m_t = [r_t, b_t] with r_t = (yaw rate, XZ velocity, height), the 4 root
-features (`LAYOUT.root`), and b_t the 259 body features (`LAYOUT.body`). `TrajectoryTransformer`
-maps normalised body rows b_{1:T} to normalised root rows r_{1:T}: a linear input projection,
-sinusoidal positional encoding, a pre-LN transformer encoder (bidirectional by default, since a
-whole clip is available; key padding mask) and a light head. The global trajectory is then the
-codec's own integration (`features.humanml3d.root_rotation_and_position`): heading from the
-cumulative yaw rate, position from the accumulated rotated planar velocities.
-
-Inputs (`model_inputs`). With `relative_velocity=True` (default) the root joint's local velocity
-is subtracted from all 22 joints' local velocities (dims 193:259), so the root's own entries
-become 0. Without this the model could copy the root's local velocity, which is nearly the
-target planar velocity, and it would then predict no motion at all on the pelvis-centred
-(stationary-root) synthetic motions it is meant for, whose root velocity entries are 0. After the
-transform a moving clip and the same body motion with a stationary root give the same inputs.
-`dropped` names body groups (ric, rot6d, local_velocity, foot_contact) that are zeroed after
-normalisation (ablations; e.g. foot contacts, which synthetic motions compute with a still pelvis).
-
-Row 0. In the reference encoding row 0 carries a yaw jump (heading 0 is forced to identity, the
-heading of frame 1 is the smoothed one). It is not noise to be hidden: row 0's ric and local
-velocity are expressed in that identity frame and row 1's in the smoothed heading, so the jump
-is the rotation between consecutive body rows, as for every other row (the relative rotation
-R(t) R(t+1)^-1 is fixed by ric[t], ric[t+1] and the root-relative velocity of row t). The model
-therefore predicts row 0 like any row and is trained on it with the same loss; features encoded
-in the "corrected" mode (no jump) need no special case either. The last row's yaw rate and
-velocity are never used by the integration (they point at a dropped frame); they are trained
-and predicted like the others and do not affect the recovered trajectory.
+"""Trajectory recovery (paper, Methods "Trajectory Recovery"): a transformer from the 259 body
+features to the 4 root features, its input transform, loss and errors (pure jnp), and the
+loaded-model wrapper `TrajectoryModel` with `recover_trajectory`. The global path is the codec's
+own integration. See docs/trajectory.md#the-model (inputs, row 0 and the last row).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from functools import partial
 
@@ -38,8 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bmocap_jax.configs.trajectory import ModelConfig, TrajectoryConfig
+from bmocap_jax.data.sources import bucket_length
+from bmocap_jax.errors import DataError
 from bmocap_jax.features import humanml3d as codec
-from bmocap_jax.features.humanml3d import LAYOUT
+from bmocap_jax.features.humanml3d import FEATURE_DIM, LAYOUT
 from bmocap_jax.features.normalization import Normalizer
 from bmocap_jax.skeleton import rotations as rot
 
@@ -69,21 +49,28 @@ def root_dims(groups: Sequence[str]) -> np.ndarray:
 
 
 def relative_velocity_body(body: Array) -> Array:
-    """(..., 259) body features with the root joint's local velocity subtracted from every joint's."""
+    """(..., 259) body features with the root joint's local velocity subtracted from every
+    joint's."""
     sl = body_slice("local_velocity")
     vel = body[..., sl].reshape(body.shape[:-1] + (-1, 3))
     vel = vel - vel[..., :1, :]
-    return jnp.concatenate([body[..., : sl.start], vel.reshape(body.shape[:-1] + (-1,)), body[..., sl.stop :]], axis=-1)
+    return jnp.concatenate(
+        [body[..., : sl.start], vel.reshape(body.shape[:-1] + (-1,)), body[..., sl.stop :]], axis=-1
+    )
 
 
 def transform_features(features: Array, relative_velocity: bool = True) -> Array:
     """(..., 263) features with the body input transform applied (root features unchanged)."""
     if not relative_velocity:
         return features
-    return jnp.concatenate([features[..., LAYOUT.root], relative_velocity_body(features[..., LAYOUT.body])], axis=-1)
+    return jnp.concatenate(
+        [features[..., LAYOUT.root], relative_velocity_body(features[..., LAYOUT.body])], axis=-1
+    )
 
 
-def model_inputs(body: Array, normalizer: Normalizer, relative_velocity: bool = True, dropped: Sequence[str] = ()) -> Array:
+def model_inputs(
+    body: Array, normalizer: Normalizer, relative_velocity: bool = True, dropped: Sequence[str] = ()
+) -> Array:
     """Unnormalised body (..., 259) -> the model's normalised inputs (..., 259).
 
     `normalizer` holds 263-dim statistics of *transformed* features (`transform_features`).
@@ -158,7 +145,9 @@ class TrajectoryTransformer(nn.Module):
         if self.causal:
             attn_mask = attn_mask & nn.make_causal_mask(jnp.ones((b, t), bool), dtype=bool)
         for i in range(self.depth):
-            x = EncoderBlock(self.width, self.heads, self.mlp_dim, self.dropout, name=f"block_{i}")(x, attn_mask, train)
+            x = EncoderBlock(self.width, self.heads, self.mlp_dim, self.dropout, name=f"block_{i}")(
+                x, attn_mask, train
+            )
         x = nn.LayerNorm(name="ln_out")(x)
         if self.head_hidden:
             x = nn.gelu(nn.Dense(self.head_hidden, name="head_hidden")(x))
@@ -181,7 +170,9 @@ def predict_root(
 
     Rows where `mask` is False come back as 0.
     """
-    x = model_inputs(jnp.asarray(body_features, jnp.float32), normalizer, relative_velocity, dropped)
+    x = model_inputs(
+        jnp.asarray(body_features, jnp.float32), normalizer, relative_velocity, dropped
+    )
     out = model.apply({"params": params}, x, mask, train=False)
     root = out * normalizer.std[LAYOUT.root] + normalizer.mean[LAYOUT.root]
     if mask is not None:
@@ -207,7 +198,9 @@ def zero_velocity_root(shape: tuple[int, ...], height: Array | float) -> Array:
     """The zero-velocity baseline: root rows (..., T, 4) of yaw rate 0, velocity 0 and `height`
     (a scalar, or per clip (..., 1))."""
     root = jnp.zeros(tuple(shape) + (ROOT_DIM,), jnp.float32)
-    return root.at[..., LAYOUT.root_height.start].set(jnp.broadcast_to(jnp.asarray(height, jnp.float32), shape))
+    return root.at[..., LAYOUT.root_height.start].set(
+        jnp.broadcast_to(jnp.asarray(height, jnp.float32), shape)
+    )
 
 
 def root_loss(
@@ -240,7 +233,11 @@ def root_loss(
         err = diff**2
     else:
         raise ValueError(f"loss kind must be l1_smooth, l1 or l2, got {kind!r}")
-    w = jnp.ones((ROOT_DIM,), jnp.float32) if dim_weights is None else jnp.asarray(dim_weights, jnp.float32)
+    w = (
+        jnp.ones((ROOT_DIM,), jnp.float32)
+        if dim_weights is None
+        else jnp.asarray(dim_weights, jnp.float32)
+    )
     m = mask.astype(jnp.float32)
     count = jnp.maximum(jnp.sum(m), 1.0)
     per_dim = jnp.sum(err * m[..., None], axis=(0, 1)) / count  # (4,)
@@ -284,6 +281,118 @@ def trajectory_errors(pred_features: Array, true_features: Array, mask: Array) -
         "heading_deg": jnp.sum(heading * m, -1),
         "height_m": jnp.sum(height * m, -1),
         "final_planar_m": jnp.where(jnp.sum(m, -1) > 0, final, 0.0),
-        "true_path_m": jnp.sum(jnp.linalg.norm(jnp.diff(p_true[..., jnp.array([0, 2])], axis=-2), axis=-1) * m[..., 1:], -1),
+        "true_path_m": jnp.sum(
+            jnp.linalg.norm(jnp.diff(p_true[..., jnp.array([0, 2])], axis=-2), axis=-1)
+            * m[..., 1:],
+            -1,
+        ),
         "frames": jnp.sum(m, -1),
     }
+
+
+# --------------------------------------------------------------------------------------------
+# The trained model
+
+
+def build_model(cfg: ModelConfig) -> TrajectoryTransformer:
+    return TrajectoryTransformer(
+        width=cfg.width,
+        depth=cfg.depth,
+        heads=cfg.heads,
+        mlp_dim=cfg.mlp_dim,
+        head_hidden=cfg.head_hidden,
+        dropout=cfg.dropout,
+        causal=cfg.causal,
+    )
+
+
+@dataclasses.dataclass
+class TrajectoryModel:
+    """A trained trajectory model: module, params, normaliser and config, with batched, bucketed
+    (no recompile per length) root prediction."""
+
+    model: TrajectoryTransformer
+    params: dict
+    normalizer: Normalizer
+    config: TrajectoryConfig
+
+    def predict_root_padded(self, body: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Already padded (B, T, 259) body and (B, T) mask -> root rows (B, T, 4), one jitted
+        call."""
+        out = predict_root(
+            self.params,
+            jnp.asarray(body, jnp.float32),
+            jnp.asarray(mask, bool),
+            model=self.model,
+            normalizer=self.normalizer,
+            relative_velocity=self.config.model.relative_velocity,
+            dropped=tuple(self.config.model.dropped_inputs),
+        )
+        return np.asarray(out)
+
+    def predict_root(
+        self,
+        body: np.ndarray,
+        mask: np.ndarray | None = None,
+        *,
+        batch_size: int = 32,
+        bucket: int = 64,
+    ) -> np.ndarray:
+        """Unnormalised body (B, T, 259) -> root rows (B, T, 4); rows outside `mask` are 0.
+
+        Time is padded to a multiple of `bucket`, the batch to a power of two (at most
+        `batch_size`; larger batches go in chunks), so repeated calls reuse a few compiled shapes.
+        """
+        body = np.asarray(body, np.float32)
+        b, t = body.shape[:2]
+        mask = np.ones((b, t), bool) if mask is None else np.asarray(mask, bool)
+        t_pad = bucket_length(max(t, 1), bucket)
+        out = np.zeros((b, t, ROOT_DIM), np.float32)
+        for start in range(0, b, batch_size):
+            n = min(batch_size, b - start)
+            rows = min(batch_size, 1 << (n - 1).bit_length())
+            pb = np.zeros((rows, t_pad, BODY_DIM), np.float32)
+            pm = np.zeros((rows, t_pad), bool)
+            pb[:n, :t] = body[start : start + n]
+            pm[:n, :t] = mask[start : start + n]
+            out[start : start + n] = self.predict_root_padded(pb, pm)[:n, :t]
+        return out
+
+
+def recover_trajectory(
+    tm: TrajectoryModel,
+    features: np.ndarray,
+    mask: np.ndarray | None = None,
+    *,
+    replace: Sequence[str] = ROOT_GROUPS,
+    batch_size: int = 32,
+    bucket: int = 64,
+) -> np.ndarray:
+    """Body features (B, T, 259) or full features (B, T, 263), unnormalised -> features (B, T, 263)
+    with the predicted root features in [0:4] and the body [4:263] unchanged.
+
+    `mask` (B, T) marks valid rows (all valid by default); root rows outside it are 0. With full
+    features, `replace` may name a subset of the root groups (root_rot_velocity,
+    root_linear_velocity, root_height) to predict; the others are kept from the input. Batched
+    and bucketed (see `TrajectoryModel.predict_root`), so new lengths do not recompile.
+    """
+    x = np.asarray(features, np.float32)
+    if x.ndim != 3 or x.shape[-1] not in (BODY_DIM, FEATURE_DIM):
+        raise DataError(
+            f"features: shape {x.shape}, expected (B, T, {BODY_DIM}) or (B, T, {FEATURE_DIM})"
+        )
+    if mask is not None and np.shape(mask) != x.shape[:2]:
+        raise DataError(f"mask: shape {np.shape(mask)}, expected {x.shape[:2]}")
+    body = x if x.shape[-1] == BODY_DIM else x[..., LAYOUT.body]
+    sel = root_dims(replace)
+    if not sel.all() and x.shape[-1] != FEATURE_DIM:
+        raise DataError(
+            f"replace={tuple(replace)} keeps some root features: "
+            f"pass full (B, T, {FEATURE_DIM}) features"
+        )
+    root = tm.predict_root(body, mask, batch_size=batch_size, bucket=bucket)
+    if not sel.all():
+        valid = np.ones(x.shape[:2], bool) if mask is None else np.asarray(mask, bool)
+        kept = np.where(valid[..., None], x[..., LAYOUT.root], 0.0)
+        root = np.where(sel, root, kept)
+    return np.concatenate([root, body], axis=-1).astype(np.float32)

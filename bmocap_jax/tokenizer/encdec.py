@@ -52,8 +52,12 @@ class Conv1d(nn.Module):
         kernel = self.param("kernel", uniform, (self.kernel_size, in_features, self.features))
         bias = self.param("bias", uniform, (self.features,))
         y = jax.lax.conv_general_dilated(
-            x, kernel.astype(x.dtype), window_strides=(self.stride,), padding=[(self.padding, self.padding)],
-            rhs_dilation=(self.dilation,), dimension_numbers=("NWC", "WIO", "NWC"),
+            x,
+            kernel.astype(x.dtype),
+            window_strides=(self.stride,),
+            padding=[(self.padding, self.padding)],
+            rhs_dilation=(self.dilation,),
+            dimension_numbers=("NWC", "WIO", "NWC"),
         )
         return y + bias.astype(x.dtype)
 
@@ -68,7 +72,9 @@ class ResConv1DBlock(nn.Module):
     @nn.compact
     def __call__(self, x: Array, mask: Array | None = None) -> Array:
         act = ACTIVATIONS[self.activation]
-        h = Conv1d(self.width, 3, padding=self.dilation, dilation=self.dilation, name="conv1")(_masked(act(x), mask))
+        h = Conv1d(self.width, 3, padding=self.dilation, dilation=self.dilation, name="conv1")(
+            _masked(act(x), mask)
+        )
         h = Conv1d(self.width, 1, name="conv2")(act(h))
         return x + h
 
@@ -114,10 +120,16 @@ class Encoder(nn.Module):
         filter_t, pad_t = self.stride_t * 2, self.stride_t // 2
         x = nn.relu(Conv1d(self.width, 3, padding=1, name="model_0")(_masked(x, mask)))
         for i in range(self.down_t):
-            x = Conv1d(self.width, filter_t, stride=self.stride_t, padding=pad_t, name=f"model_{2 + i}_0")(_masked(x, mask))
+            x = Conv1d(
+                self.width, filter_t, stride=self.stride_t, padding=pad_t, name=f"model_{2 + i}_0"
+            )(_masked(x, mask))
             mask = downsample_mask(mask, self.stride_t)
-            x = Resnet1D(self.width, self.depth, self.growth, self.activation, name=f"model_{2 + i}_1")(x, mask)
-        return Conv1d(self.code_dim, 3, padding=1, name=f"model_{2 + self.down_t}")(_masked(x, mask))
+            x = Resnet1D(
+                self.width, self.depth, self.growth, self.activation, name=f"model_{2 + i}_1"
+            )(x, mask)
+        return Conv1d(self.code_dim, 3, padding=1, name=f"model_{2 + self.down_t}")(
+            _masked(x, mask)
+        )
 
 
 class Decoder(nn.Module):
@@ -135,9 +147,15 @@ class Decoder(nn.Module):
     def __call__(self, z: Array, mask: Array | None = None) -> Array:
         x = nn.relu(Conv1d(self.width, 3, padding=1, name="model_0")(_masked(z, mask)))
         for i in range(self.down_t):
-            x = Resnet1D(self.width, self.depth, self.growth, self.activation, name=f"model_{2 + i}_0")(x, mask)
+            x = Resnet1D(
+                self.width, self.depth, self.growth, self.activation, name=f"model_{2 + i}_0"
+            )(x, mask)
             x = jnp.repeat(x, self.stride_t, axis=1)  # nearest-neighbour upsampling
             mask = upsample_mask(mask, self.stride_t)
             x = Conv1d(self.width, 3, padding=1, name=f"model_{2 + i}_2")(_masked(x, mask))
-        x = nn.relu(Conv1d(self.width, 3, padding=1, name=f"model_{2 + self.down_t}")(_masked(x, mask)))
-        return Conv1d(self.output_dim, 3, padding=1, name=f"model_{4 + self.down_t}")(_masked(x, mask))
+        x = nn.relu(
+            Conv1d(self.width, 3, padding=1, name=f"model_{2 + self.down_t}")(_masked(x, mask))
+        )
+        return Conv1d(self.output_dim, 3, padding=1, name=f"model_{4 + self.down_t}")(
+            _masked(x, mask)
+        )

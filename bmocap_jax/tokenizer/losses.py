@@ -59,5 +59,10 @@ def vq_loss(
     rec = weighted_mean(rec_w, w)
     pos = weighted_mean(pos_w, w)
     total = rec + alpha * pos + beta * commit_loss
-    return total, {"loss": total, "recon_loss": rec, "position_loss": pos, "commit_loss": commit_loss,
-                   "recon_per_window": rec_w}
+    return total, {
+        "loss": total,
+        "recon_loss": rec,
+        "position_loss": pos,
+        "commit_loss": commit_loss,
+        "recon_per_window": rec_w,
+    }

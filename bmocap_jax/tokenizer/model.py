@@ -1,14 +1,6 @@
 """The VQ-VAE: encoder -> EMA quantizer -> decoder, T2M-GPT's architecture in (B, T, C) layout.
-
-Variables: 'params' (encoder, decoder) and 'codebook' (see `quantizer.py`). A training call
-needs `mutable=['codebook']` and a 'quantizer' PRNG stream:
-
-    model = VQVAE(num_codes=2048)
-    variables = model.init({'params': key}, x)               # codebook not yet initialised
-    (recon, aux), updates = model.apply(variables, x, train=True, step=s,
-                                        rngs={'quantizer': k}, mutable=['codebook'])
-    codes = model.apply(variables, x, method=VQVAE.encode)   # (B, T / 4) int32
-    recon = model.apply(variables, codes, method=VQVAE.decode)
+Variables 'params' and 'codebook'; a training call needs mutable=['codebook'] and a 'quantizer'
+PRNG stream. See docs/tokenizer.md#the-model.
 """
 
 from __future__ import annotations
@@ -49,12 +41,19 @@ class VQVAE(nn.Module):
         self.encoder = Encoder(width=self.width, code_dim=self.code_dim, **common)
         self.decoder = Decoder(output_dim=self.input_dim, width=self.width, **common)
         self.quantizer = EMAQuantizer(
-            num_codes=self.num_codes, code_dim=self.code_dim, mu=self.mu,
-            reset_threshold=self.reset_threshold, reset_every=self.reset_every,
-            reset_source=self.reset_source, reset_stats=self.reset_stats, chunk_size=self.chunk_size,
+            num_codes=self.num_codes,
+            code_dim=self.code_dim,
+            mu=self.mu,
+            reset_threshold=self.reset_threshold,
+            reset_every=self.reset_every,
+            reset_source=self.reset_source,
+            reset_stats=self.reset_stats,
+            chunk_size=self.chunk_size,
         )
 
-    def __call__(self, x: Array, mask: Array | None = None, train: bool = False, step: Array | None = None):
+    def __call__(
+        self, x: Array, mask: Array | None = None, train: bool = False, step: Array | None = None
+    ):
         """x (B, T, D) normalised features, T a multiple of the downsampling -> (recon, aux)."""
         z = self.encoder(x, mask)
         code_mask = downsample_mask(mask, self.downsampling)

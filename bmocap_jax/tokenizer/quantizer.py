@@ -1,23 +1,5 @@
 """EMA vector quantizer with dead-code reset, its whole state in the 'codebook' collection.
-
-Collection 'codebook' (all checkpointed; nothing lives outside it):
-  codewords   (K, D)  the code vectors
-  ema_sum     (K, D)  EMA of the sum of latents assigned to each code
-  ema_count   (K,)    EMA of each code's hit count
-  initialized ()      False until the first training batch has initialised the codebook
-
-One training call, on latents X (N, D) with validity weights:
-  1. if not initialized: codewords = ema_sum = first K latents (tiled with noise when N < K,
-     T2M-GPT's rule), ema_count = 1 (a pure branch on the flag: a restored or converted
-     codebook is never re-initialised);
-  2. nearest code by squared distance, computed over chunks of codes so K = 32768 fits;
-  3. commitment loss mean((x - sg(q))^2), straight-through output x + sg(q - x);
-  4. ema_sum <- mu ema_sum + (1 - mu) sum_k, ema_count <- mu ema_count + (1 - mu) n_k;
-  5. every `reset_every` steps, codes with ema_count < `reset_threshold` are replaced by
-     candidate latents ('batch': row k of the (tiled, noised) batch, as T2M-GPT; 'random':
-     latents drawn uniformly with the 'quantizer' PRNG stream); their EMA statistics are kept,
-     as in T2M-GPT (`reset_stats=True` sets them to the new code with count 1 instead).
-Perplexity always comes from the current batch's code histogram.
+State and training-call steps: docs/tokenizer.md#the-quantizer-and-its-state.
 """
 
 from __future__ import annotations
@@ -38,7 +20,9 @@ def nearest_code(x: Array, codewords: Array, chunk_size: int = 4096) -> tuple[Ar
     k, d = codewords.shape
     chunk = min(chunk_size, k)
     pad = (-k) % chunk
-    padded = jnp.concatenate([codewords, jnp.zeros((pad, d), codewords.dtype)]) if pad else codewords
+    padded = (
+        jnp.concatenate([codewords, jnp.zeros((pad, d), codewords.dtype)]) if pad else codewords
+    )
     valid = jnp.arange(k + pad) < k
     chunks = padded.reshape(-1, chunk, d)
     valid = valid.reshape(-1, chunk)
@@ -109,10 +93,16 @@ class EMAQuantizer(nn.Module):
         idx, _ = nearest_code(flat, self.codewords.value, self.chunk_size)
         return idx.reshape(z.shape[:-1])
 
-    def __call__(self, z: Array, mask: Array | None = None, train: bool = False, step: Array | None = None):
+    def __call__(
+        self, z: Array, mask: Array | None = None, train: bool = False, step: Array | None = None
+    ):
         """z (B, T', D) -> (quantised with straight-through (B, T', D), aux dict)."""
         flat = z.reshape(-1, z.shape[-1]).astype(jnp.float32)
-        weights = jnp.ones((flat.shape[0],), flat.dtype) if mask is None else mask.reshape(-1).astype(flat.dtype)
+        weights = (
+            jnp.ones((flat.shape[0],), flat.dtype)
+            if mask is None
+            else mask.reshape(-1).astype(flat.dtype)
+        )
         if train:
             self._maybe_initialize(flat, weights)
         codewords = self.codewords.value
@@ -136,8 +126,12 @@ class EMAQuantizer(nn.Module):
         key = self.make_rng("quantizer")
         if self.reset_source == "random":
             p = (weights > 0).astype(flat.dtype)
-            rows = jax.random.choice(key, flat.shape[0], (self.num_codes,), p=p / jnp.maximum(jnp.sum(p), 1.0))
-            noise = jax.random.normal(jax.random.fold_in(key, 1), (self.num_codes, flat.shape[1]), flat.dtype)
+            rows = jax.random.choice(
+                key, flat.shape[0], (self.num_codes,), p=p / jnp.maximum(jnp.sum(p), 1.0)
+            )
+            noise = jax.random.normal(
+                jax.random.fold_in(key, 1), (self.num_codes, flat.shape[1]), flat.dtype
+            )
             return flat[rows] + noise * (0.01 / jnp.sqrt(flat.shape[1]))
         if self.reset_source != "batch":
             raise ValueError(f"reset_source must be 'batch' or 'random', got {self.reset_source!r}")
@@ -170,7 +164,9 @@ class EMAQuantizer(nn.Module):
         cand = self._candidates(flat, weights)
         mean = ema_sum / jnp.maximum(ema_count, 1e-12)[:, None]
         # live codes follow their EMA mean; dead ones are replaced now, or kept until a reset step
-        codewords = jnp.where(alive[:, None], mean, jnp.where(dead[:, None], cand, self.codewords.value))
+        codewords = jnp.where(
+            alive[:, None], mean, jnp.where(dead[:, None], cand, self.codewords.value)
+        )
         if self.reset_stats:
             ema_sum = jnp.where(dead[:, None], cand, ema_sum)
             ema_count = jnp.where(dead, 1.0, ema_count)

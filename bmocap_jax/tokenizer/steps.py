@@ -15,9 +15,9 @@ import optax
 
 from bmocap_jax import rng
 from bmocap_jax.configs.tokenizer import LossConfig, ModelConfig, OptimConfig, QuantizerConfig
+from bmocap_jax.infra.state import TrainState
 from bmocap_jax.tokenizer.losses import vq_loss
 from bmocap_jax.tokenizer.model import VQVAE
-from bmocap_jax.training.state import TrainState
 
 Array = jax.Array
 
@@ -41,10 +41,14 @@ def learning_rate_schedule(cfg: OptimConfig):
 
 def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
     """AdamW (torch defaults eps 1e-8) on the params only; the codebook is never optimised."""
-    return optax.adamw(learning_rate_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=1e-8, weight_decay=cfg.weight_decay)
+    return optax.adamw(
+        learning_rate_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=1e-8, weight_decay=cfg.weight_decay
+    )
 
 
-def init_state(model: VQVAE, tx: optax.GradientTransformation, seed: int, window: int) -> TrainState:
+def init_state(
+    model: VQVAE, tx: optax.GradientTransformation, seed: int, window: int
+) -> TrainState:
     """Fresh state; the codebook is uninitialised until the first training batch."""
     x = jnp.zeros((1, window, model.input_dim), jnp.float32)
     variables = model.init({"params": rng.stream_key(seed, "params")}, x)

@@ -1,13 +1,6 @@
-"""Stick-figure animations of HumanML3D-skeleton motions, headless (matplotlib Agg, no pyplot).
-
-Coordinates are the dataset's: metres, Y up; a processed clip faces +Z at frame 0 with its left
-side at +X. Plots use matplotlib's Z-up 3D axes through the proper rotation
-(x, y, z) -> (x, -z, y), so nothing is mirrored, and the default camera looks at the front of a
-+Z-facing body (its left side appears on the viewer's right). The left side is drawn red, the
-right side blue, the spine and head black; the root's ground track is drawn grey.
-
-`build_figure` and `plot_pose` only build figures; `render_motions` and `render_frame` write
-files atomically (GIF through Pillow, MP4 only when ffmpeg is installed).
+"""Stick-figure animations of HumanML3D-skeleton motions, headless (matplotlib Agg, no pyplot):
+`build_figure` and `plot_pose` build figures, `render_motions` and `render_frame` write files.
+Axes, camera and colours: docs/representation.md#rendering.
 """
 
 from __future__ import annotations
@@ -26,8 +19,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from PIL import Image
 
-from bmocap_jax.data.io import atomic_path
 from bmocap_jax.errors import ConfigError, DataError
+from bmocap_jax.fileio import atomic_path
 from bmocap_jax.skeleton import topology as topo
 
 CHAIN_COLORS = ("#1f5fbf", "#d03030", "#202020", "#1f5fbf", "#d03030")  # per KINEMATIC_CHAINS entry
@@ -387,7 +380,8 @@ def render_frame(
     panel_size: float = 3.0,
     view: tuple[float, float] = (VIEW_ELEV, VIEW_AZIM),
 ) -> Path:
-    """Write one frame of the side-by-side figure as a PNG, atomically (`view`: elevation, azimuth)."""
+    """Write one frame of the side-by-side figure as a PNG, atomically (`view`: elevation,
+    azimuth)."""
     out_path = Path(out_path)
     mf = build_figure(motions, titles, caption, panel_size=panel_size, dpi=dpi, view=view)
     mf.update(frame)

@@ -17,14 +17,38 @@ def test_features_encode_decode_round_trip(humanml3d_samples, tmp_path):
     np.save(tmp_path / "vecs.npy", feats)
     assert main(["features", "decode", str(tmp_path / "vecs.npy"), str(tmp_path / "j2.npy")]) == 0
     np.testing.assert_allclose(np.load(tmp_path / "j2.npy"), joints, atol=1e-5)
-    assert main(["features", "decode", str(tmp_path / "vecs.npy"), str(tmp_path / "j3.npy"), "--from", "rotations"]) == 0
+    assert (
+        main(
+            [
+                "features",
+                "decode",
+                str(tmp_path / "vecs.npy"),
+                str(tmp_path / "j3.npy"),
+                "--from",
+                "rotations",
+            ]
+        )
+        == 0
+    )
     np.testing.assert_allclose(np.load(tmp_path / "j3.npy"), joints, atol=1e-5)
 
 
 def test_features_batch_and_corrected_mode(humanml3d_samples, tmp_path):
     joints = np.load(humanml3d_samples / "new_joints" / "000000.npy")[:80]
     np.save(tmp_path / "batch.npy", np.stack([joints, joints[::-1]]))
-    assert main(["features", "encode", str(tmp_path / "batch.npy"), str(tmp_path / "f.npy"), "--mode", "corrected"]) == 0
+    assert (
+        main(
+            [
+                "features",
+                "encode",
+                str(tmp_path / "batch.npy"),
+                str(tmp_path / "f.npy"),
+                "--mode",
+                "corrected",
+            ]
+        )
+        == 0
+    )
     assert np.load(tmp_path / "f.npy").shape == (2, 79, 263)
 
 
@@ -51,7 +75,9 @@ def test_bad_input_fails_clearly_and_writes_nothing(tmp_path, capsys):
 
 def test_make_toy_data_and_check(tmp_path, capsys):
     out = tmp_path / "toy"
-    assert main(["make-toy-data", str(out), "--clips", "14", "--seed", "1", "--holdout", "wave"]) == 0
+    assert (
+        main(["make-toy-data", str(out), "--clips", "14", "--seed", "1", "--holdout", "wave"]) == 0
+    )
     assert (out / "ood.txt").read_text().split() == ["000004"]
     assert main(["data", "check", str(out), "--joints", "--texts"]) == 0
     assert "14 clips loaded" in capsys.readouterr().out

@@ -17,6 +17,7 @@ from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.skeleton import kinematics as kin
 from bmocap_jax.skeleton import rotations as rot
 from bmocap_jax.skeleton import topology as topo
+from bmocap_jax.stages import bvh_import
 
 ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 WALKS = ("131_01", "iclone_02_01", "iclone_07_12")  # all <= 256 frames at 20 fps: one codec compile
@@ -198,6 +199,49 @@ def test_two_rotation_channels_and_rest_offsets():
     assert bvh.fps == 20.0 and bvh.joints[3].end_site
 
 
+def numpy_positions(bvh: B.Bvh, positions: str = "replace") -> np.ndarray:
+    """Every node's positions by a matrix chain written here (R_j = R_parent Euler_j)."""
+    trans = B.local_translations(bvh, positions)
+    glob = np.empty(trans.shape[:2] + (3, 3))
+    pos = np.empty(trans.shape)
+    for j, joint in enumerate(bvh.joints):
+        cols = [joint.channel_start + i for i, c in enumerate(joint.channels) if "rotation" in c]
+        order = joint.rotation_order.upper()
+        local = compose(order, bvh.motion[:, cols]) if order else np.eye(3)
+        if joint.parent < 0:
+            glob[:, j], pos[:, j] = local, trans[:, j]
+        else:
+            glob[:, j] = glob[:, joint.parent] @ local
+            pos[:, j] = pos[:, joint.parent] + np.einsum(
+                "tij,tj->ti", glob[:, joint.parent], trans[:, j]
+            )
+    return pos
+
+
+@pytest.mark.parametrize("name", ["131_01", "iclone_02_01"])
+def test_real_hierarchy_positions_match_a_numpy_chain(bvh_samples, name):
+    bvh = B.read_bvh(bvh_samples / f"{name}.bvh")
+    bvh.motion = bvh.motion[:40]
+    mode = B.position_mode(bvh)[0]
+    want = numpy_positions(bvh, mode)
+    got = B.bvh_positions(bvh, positions=mode)
+    assert got.shape == want.shape == (40, len(bvh.joints), 3)
+    scale = np.abs(want).max()
+    np.testing.assert_allclose(got, want, atol=2e-6 * scale)  # float32 FK, file units
+
+
+def test_format_bvh_round_trips_a_real_file(bvh_samples, tmp_path):
+    bvh = B.read_bvh(bvh_samples / "iclone_02_01.bvh")
+    B.write_bvh(tmp_path / "again.bvh", bvh)
+    again = B.read_bvh(tmp_path / "again.bvh")
+    assert again.names == bvh.names and again.parents == bvh.parents
+    assert [j.channels for j in again.joints] == [j.channels for j in bvh.joints]
+    assert [j.end_site for j in again.joints] == [j.end_site for j in bvh.joints]
+    np.testing.assert_allclose(again.offsets, bvh.offsets, atol=5e-7)
+    np.testing.assert_allclose(again.motion, bvh.motion, atol=5e-7)
+    assert abs(again.frame_time - bvh.frame_time) < 5e-9 and again.fps == bvh.fps
+
+
 def test_position_channels_on_a_non_root_joint():
     nodes = [
         {"name": "r", "parent": -1, "offset": (0, 0, 0), "channels": POS + rot_channels("ZXY")},
@@ -261,7 +305,7 @@ def test_resampling_to_20fps_follows_the_true_rotation(src_fps):
     t = np.arange(31) / 20.0
     yaw = np.deg2rad(150.0 + rate * t)
     want = np.stack([t + np.sin(yaw), np.zeros_like(t), np.cos(yaw)], axis=1)
-    np.testing.assert_allclose(pos[:, 0, 0], t, atol=1e-9)  # root: linear
+    np.testing.assert_allclose(pos[:, 0, 0], t, atol=1e-6)  # root: linear (float32 FK)
     np.testing.assert_allclose(pos[:, 2], want, atol=2e-5)  # end site on the true circle
     if src_fps in (30.0, 50.0):  # in-between frames: per-coordinate interpolation would be off
         raw = B.bvh_positions(bvh)
@@ -470,7 +514,7 @@ def test_all_samples_parse_and_map(bvh_samples):
         m = B.resolve_mapping(bvh)
         family, unit = FAMILIES[f.stem.split("_")[0]]
         assert m.skeleton == family, f.name
-        name, scale, _ = B.resolve_units("auto", B._leg_length(m, B.rest_positions(bvh)))
+        name, scale, _ = B.resolve_units("auto", B.leg_length(m.apply(B.rest_positions(bvh))))
         assert name == unit, f.name
         assert bvh.fps in (60.0, 120.0)
         # The name heuristic alone finds the same limb joints as the built-in map.
@@ -544,7 +588,7 @@ def reimport(text: str) -> np.ndarray:
 
 
 def turned(joints: np.ndarray, turns: float = 1.0) -> np.ndarray:
-    """Rotate frame t about the vertical through the first root by turns * 360 * t / (T-1) degrees."""
+    """Rotate frame t about the vertical through the first root by turns * 360 t / (T-1) deg."""
     yaw = np.linspace(0.0, 360.0 * turns, joints.shape[0])
     centre = joints[0, 0] * [1, 0, 1]
     return np.einsum("tij,tkj->tki", elemental("Y", yaw), joints - centre) + centre
@@ -555,7 +599,7 @@ def test_swing_ik_rebuilds_joints_with_library_fk(humanml3d_samples):
 
     @jax.jit
     def ik_fk(joints):
-        local = rot.quat_to_matrix(kin.swing_inverse_kinematics(joints, B._root_frame(joints)))
+        local = rot.quat_to_matrix(kin.swing_inverse_kinematics(joints, B.root_frame(joints)))
         return kin.forward_kinematics_matrices(
             local, joints[:, 0], topo.TARGET_OFFSETS, topo.PARENTS, topo.PARENTS
         )
@@ -618,6 +662,13 @@ def test_continuous_euler_removes_branch_and_wrap_jumps():
 # ---------------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------------
+
+
+def test_import_stage_fails_when_no_file_imports(tmp_path):
+    (tmp_path / "broken.bvh").write_text("HIERARCHY\nROOT x\n{\n")
+    with pytest.raises(DataError, match="no clip imported .1 failed.*broken.bvh"):
+        bvh_import.import_bvh_files([tmp_path], tmp_path / "ds", progress=False)
+    assert not (tmp_path / "ds" / "report.json").exists()
 
 
 def test_cli_import_and_export(tmp_path, bvh_samples, capsys):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from bmocap_jax import fileio
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.data import io
 from bmocap_jax.errors import DataError
 
 
@@ -15,7 +15,10 @@ def test_real_samples_load_and_report_missing(humanml3d_samples):
     assert all(p.reason.startswith("missing") for p in result.problems)
     assert "29226 missing" in result.summary()
     clip = next(c for c in result.clips if c.id == "000000")
-    assert clip.features.dtype == np.float32 and clip.features.shape == (116, 263)  # float64 on disk
+    assert clip.features.dtype == np.float32 and clip.features.shape == (
+        116,
+        263,
+    )  # float64 on disk
     assert clip.joints.shape == (116, 22, 3)
 
 
@@ -58,13 +61,15 @@ def test_broken_clips_are_reported_not_raised(tmp_path):
     good = np.zeros((30, 263), np.float32)
     layout.write_clip(tmp_path, "good", features=good)
     bad_shape = np.zeros((30, 262), np.float32)
-    io.save_npy(tmp_path / "new_joint_vecs" / "shape.npy", bad_shape)
+    fileio.save_npy(tmp_path / "new_joint_vecs" / "shape.npy", bad_shape)
     nan = good.copy()
     nan[3, 7] = np.nan
-    io.save_npy(tmp_path / "new_joint_vecs" / "nan.npy", nan)
+    fileio.save_npy(tmp_path / "new_joint_vecs" / "nan.npy", nan)
     (tmp_path / "new_joint_vecs" / "garbage.npy").write_bytes(b"not an npy file")
-    io.save_npy(tmp_path / "new_joint_vecs" / "short.npy", good[:5])
-    result = layout.load_clips(tmp_path, ["good", "shape", "nan", "garbage", "short", "absent"], min_frames=10)
+    fileio.save_npy(tmp_path / "new_joint_vecs" / "short.npy", good[:5])
+    result = layout.load_clips(
+        tmp_path, ["good", "shape", "nan", "garbage", "short", "absent"], min_frames=10
+    )
     reasons = {p.id: p.reason for p in result.problems}
     assert [c.id for c in result.clips] == ["good"]
     assert "expected (T, 263)" in reasons["shape"]
@@ -82,9 +87,9 @@ def test_missing_split_file_names_the_alternatives(tmp_path):
 
 def test_atomic_write_keeps_old_file_on_failure(tmp_path):
     target = tmp_path / "x.txt"
-    io.write_text(target, "old")
+    fileio.write_text(target, "old")
     with pytest.raises(RuntimeError):
-        with io.atomic_path(target) as tmp:
+        with fileio.atomic_path(target) as tmp:
             tmp.write_text("half")
             raise RuntimeError("interrupted")
     assert target.read_text() == "old"

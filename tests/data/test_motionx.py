@@ -1,4 +1,4 @@
-"""Motion-X++ HumanML3D-format layout: grouped loading, paper groups, resampling, translation fix."""
+"""Motion-X++ in HumanML3D format: grouped loading, paper groups, resampling, translation fix."""
 
 from __future__ import annotations
 
@@ -159,3 +159,11 @@ def test_resampled_load_reencodes(tmp_path, sample):
     step = lambda f: np.abs(f[:, codec.LAYOUT.root_linear_velocity]).sum()  # noqa: E731
     ratio = step(fixed.clips[0].features) / step(raw.clips[0].features[:-1])
     assert 0.4 < ratio < 0.6
+
+
+def test_decode_features_pads_without_changing_the_result(sample):
+    feats, _ = sample
+    for n in (5, 116):
+        np.testing.assert_allclose(
+            mx.decode_features(feats[:n]), np.asarray(codec.decode(feats[:n])), atol=1e-6
+        )

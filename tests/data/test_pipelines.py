@@ -29,7 +29,9 @@ def batches(ds, k):
 
 def test_windows_are_contiguous_crops_of_their_clip():
     clips = make_clips(6, 0)
-    ds = pipelines.training_batches(clips, None, batch_size=4, window=16, seed=3, mean=np.zeros(5), std=np.ones(5))
+    ds = pipelines.training_batches(
+        clips, None, batch_size=4, window=16, seed=3, mean=np.zeros(5), std=np.ones(5)
+    )
     for b in batches(ds, 5):
         assert b["features"].shape == (4, 16, 5)
         for w in b["features"]:
@@ -42,7 +44,10 @@ def test_normalisation_applied():
     clips = make_clips(3, 0)
     mean = np.array([0, 10, 0, 0, 0], np.float32)
     std = np.array([1, 2, 1, 1, 1], np.float32)
-    b = batches(pipelines.training_batches(clips, None, batch_size=2, window=8, seed=0, mean=mean, std=std), 1)[0]
+    b = batches(
+        pipelines.training_batches(clips, None, batch_size=2, window=8, seed=0, mean=mean, std=std),
+        1,
+    )[0]
     frame = b["features"][0, 0, 1] * 2 + 10
     assert float(frame).is_integer()
 
@@ -70,12 +75,19 @@ def test_same_seed_same_batches_different_seed_differs():
 
 def test_batches_do_not_depend_on_read_order_or_worker_count():
     clips, syn = make_clips(8, 0), make_clips(6, 1, seed=1)
-    ds = pipelines.training_batches(clips, syn, ratio=(1, 2), batch_size=4, window=8, seed=5, mean=np.zeros(5),
-                                    std=np.ones(5))
+    ds = pipelines.training_batches(
+        clips, syn, ratio=(1, 2), batch_size=4, window=8, seed=5, mean=np.zeros(5), std=np.ones(5)
+    )
     in_order = [b["features"] for b in batches(ds, 8)]
     backwards = [ds[k]["features"] for k in reversed(range(8))][::-1]  # random access, any order
-    it = iter(ds.to_iter_dataset().mp_prefetch(grain.MultiprocessingOptions(num_workers=2, per_worker_buffer_size=1)))
-    two_workers = [np.array(next(it)["features"]) for _ in range(8)]  # copies: worker memory is released
+    it = iter(
+        ds.to_iter_dataset().mp_prefetch(
+            grain.MultiprocessingOptions(num_workers=2, per_worker_buffer_size=1)
+        )
+    )
+    two_workers = [
+        np.array(next(it)["features"]) for _ in range(8)
+    ]  # copies: worker memory is released
     it.close()
     for a, b, c in zip(in_order, backwards, two_workers):
         np.testing.assert_array_equal(a, b)
@@ -85,7 +97,9 @@ def test_batches_do_not_depend_on_read_order_or_worker_count():
 
 def test_iterator_state_resumes_at_the_next_batch():
     clips = make_clips(8, 0)
-    ds = pipelines.training_batches(clips, None, batch_size=4, window=8, seed=2, mean=np.zeros(5), std=np.ones(5))
+    ds = pipelines.training_batches(
+        clips, None, batch_size=4, window=8, seed=2, mean=np.zeros(5), std=np.ones(5)
+    )
     it = iter(ds.to_iter_dataset())
     for _ in range(3):
         next(it)
@@ -104,8 +118,16 @@ def test_bad_configurations():
         pipelines.parse_ratio("0:0")
     assert pipelines.parse_ratio("1:4") == (1, 4)
     with pytest.raises(ConfigError, match="no synthetic"):
-        pipelines.training_batches(make_clips(2, 0), None, ratio=(1, 1), batch_size=2, window=8, seed=0,
-                                   mean=np.zeros(5), std=np.ones(5))
+        pipelines.training_batches(
+            make_clips(2, 0),
+            None,
+            ratio=(1, 1),
+            batch_size=2,
+            window=8,
+            seed=0,
+            mean=np.zeros(5),
+            std=np.ones(5),
+        )
     with pytest.raises(DataError, match="shorter than the window"):
         pipelines.window_dataset(make_clips(2, 0, frames=(10, 12)), 64, 0, np.zeros(5), np.ones(5))
 

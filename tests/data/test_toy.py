@@ -68,7 +68,9 @@ def test_physically_sensible(dataset):
     for clip in result.clips:
         j, f = clip.joints, clip.features
         lengths = np.asarray(kin.bone_lengths(j))[:, 1:]
-        np.testing.assert_allclose(lengths, np.broadcast_to(topo.TARGET_BONE_LENGTHS[1:], lengths.shape), atol=1e-5)
+        np.testing.assert_allclose(
+            lengths, np.broadcast_to(topo.TARGET_BONE_LENGTHS[1:], lengths.shape), atol=1e-5
+        )
         assert abs(j[..., 1].min()) < 1e-5  # on the floor
         contact = f[:, codec.LAYOUT.foot_contact] > 0.5
         feet = j[:, list(topo.FOOT_JOINTS), 1]
@@ -80,7 +82,9 @@ def test_physically_sensible(dataset):
             # rule also fires at slow turning points (a kick's apex), hence a quantile
             lowest = np.minimum(feet[:-1, [0, 2]], feet[:-1, [1, 3]])  # per foot: min(ankle, toe)
             in_contact = contact[:-1, [0, 2]] | contact[:-1, [1, 3]]
-            assert np.quantile(lowest[in_contact], 0.9) < 0.08, clip.id  # slow in-place steps count too
+            assert np.quantile(lowest[in_contact], 0.9) < 0.08, (
+                clip.id
+            )  # slow in-place steps count too
         if groups[clip.id] in ("walk", "run", "side_step"):
             assert 0.2 < contact.mean() < 0.95  # alternating stance and swing
         if groups[clip.id] in ("wave", "squat", "bend"):
@@ -93,5 +97,31 @@ def test_planted_feet_do_not_slide():
     speed = np.linalg.norm(np.diff(ankles, axis=0), axis=-1) * toy.FPS
     planted = speed < 0.05
     assert planted.mean() > 0.4  # each foot stands still for most of its stance
-    root_speed = np.linalg.norm(np.diff(clip.joints[:, 0, [0, 2]], axis=0), axis=-1).mean() * toy.FPS
+    root_speed = (
+        np.linalg.norm(np.diff(clip.joints[:, 0, [0, 2]], axis=0), axis=-1).mean() * toy.FPS
+    )
     assert 0.6 < root_speed < 1.8
+
+
+def test_legs_come_from_two_bone_ik_knees_forward():
+    clip = toy.make_clip(0, 0, "walk")
+    j = clip.joints
+    up = np.array([0.0, 1.0, 0.0])
+    forward = np.cross(j[:, 1] - j[:, 2], up)  # left hip minus right hip, crossed with up
+    forward /= np.linalg.norm(forward, axis=-1, keepdims=True)
+    for hip, knee, ankle in ((1, 4, 7), (2, 5, 8)):
+        np.testing.assert_allclose(
+            np.linalg.norm(j[:, knee] - j[:, hip], axis=-1),
+            topo.TARGET_BONE_LENGTHS[knee],
+            atol=1e-5,
+        )
+        np.testing.assert_allclose(
+            np.linalg.norm(j[:, ankle] - j[:, knee], axis=-1),
+            topo.TARGET_BONE_LENGTHS[ankle],
+            atol=1e-5,
+        )
+        axis = j[:, ankle] - j[:, hip]
+        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+        thigh = j[:, knee] - j[:, hip]
+        bend = thigh - np.sum(thigh * axis, -1, keepdims=True) * axis  # knee off the hip-ankle line
+        assert (np.sum(bend * forward, axis=-1) > 0).all()  # knees bend forward, never backward

@@ -1,17 +1,14 @@
-"""The Flax evaluator against an independent numpy model, and evaluator training."""
+"""The Flax evaluator networks against an independent numpy model."""
 
 from __future__ import annotations
-
-import dataclasses
-import json
 
 import chex
 import jax
 import numpy as np
 import pytest
 
+from bmocap_jax.configs.evaluator import EvaluatorModelConfig
 from bmocap_jax.evaluation import evaluator as ev
-from bmocap_jax.evaluation import metrics
 
 SIZES = dict(dim_word=8, dim_movement_enc_hidden=12, dim_movement_latent=10, dim_text_hidden=9,
              dim_motion_hidden=11, dim_coemb_hidden=7)
@@ -36,7 +33,12 @@ def _np_gru(p, x, h):
 
 def _np_bigru(p, x, length):
     seq = x[:length]
-    return np.concatenate([_np_gru(p["forward"], seq, p["hidden"][0]), _np_gru(p["backward"], seq[::-1], p["hidden"][1])])
+    return np.concatenate(
+        [
+            _np_gru(p["forward"], seq, p["hidden"][0]),
+            _np_gru(p["backward"], seq[::-1], p["hidden"][1]),
+        ]
+    )
 
 
 def _np_head(p, x):
@@ -50,7 +52,10 @@ def _np_conv(p, x):
     """Conv1d k4 s2 p1 on (T, C) with kernel (4, C, O)."""
     xp = np.pad(x, ((1, 1), (0, 0)))
     t_out = (x.shape[0] + 2 - 4) // 2 + 1
-    return np.stack([np.einsum("kc,kco->o", xp[2 * t : 2 * t + 4], p["kernel"]) for t in range(t_out)]) + p["bias"]
+    return (
+        np.stack([np.einsum("kc,kco->o", xp[2 * t : 2 * t + 4], p["kernel"]) for t in range(t_out)])
+        + p["bias"]
+    )
 
 
 def _np_motion(params, x, length):
@@ -78,7 +83,8 @@ def tiny():
     params = ev.init_params(model, jax.random.key(3))
     # Non-trivial LayerNorm parameters.
     params = jax.tree_util.tree_map_with_path(
-        lambda path, v: v + 0.3 if "norm" in str(path) else v, params)
+        lambda path, v: v + 0.3 if "norm" in str(path) else v, params
+    )
     return model, params
 
 
@@ -104,7 +110,9 @@ def test_text_embedding_matches_numpy_and_ignores_padding(tiny):
     want = np.stack([_np_text(p, wv[i], pos[i], int(n)) for i, n in enumerate(lengths)])
     np.testing.assert_allclose(got, want, atol=1e-4)
     wv[1, 3:] = 50.0  # beyond sent_len
-    np.testing.assert_allclose(np.asarray(ev.embed_texts(params, wv, pos, lengths, model=model)), got, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(ev.embed_texts(params, wv, pos, lengths, model=model)), got, atol=1e-6
+    )
 
 
 def test_lengths_do_not_retrace(tiny):
@@ -120,43 +128,11 @@ def test_lengths_do_not_retrace(tiny):
         embed(params, x, np.array(lens))
 
 
-# -------------------------------------------------------------------------------------- training
-
-
-def test_trained_evaluator_separates_held_out_pairs(trained_workdir, captioned_data):
-    from bmocap_jax.data import humanml3d as layout
-    from bmocap_jax.training.evaluator import load_evaluator
-
-    evaluator = load_evaluator(trained_workdir)
-    test = layout.load_split(captioned_data, "test", captions=True).clips
-    motions = evaluator.embed_motions([c.features for c in test])
-    texts = evaluator.embed_texts([c.captions[0] for c in test])
-    rp = metrics.r_precision(texts, motions, 32, 3, key=jax.random.key(0))
-    # 6 families in a batch of 32: perfect family recognition gives about 0.19 / 0.56; chance 1/32, 3/32.
-    assert rp[0] > 3 / 32 and rp[2] > 0.3, rp
-    matched = np.linalg.norm(texts - motions, axis=1).mean()
-    mismatched = np.linalg.norm(texts - np.roll(motions, 1, axis=0), axis=1).mean()
-    assert matched < 0.6 * mismatched
-    meta = json.loads((trained_workdir / "evaluator" / "evaluator.json").read_text())
-    assert meta["text"]["kind"] == "vocab" and meta["normalizer"] is True
-    assert meta["provenance"]["stats"] == "computed from the training split"
-    log = [json.loads(line) for line in (trained_workdir / "log.jsonl").read_text().splitlines()]
-    match = [r["loss"] for r in log if r.get("stage") == "match"]
-    assert match[-1] < match[0]
-    # Root and foot-contact std are divided by feat_bias = 5 relative to the other dims' groups.
-    assert evaluator.std[0] < evaluator.std[4]
-
-
-def test_resume_gives_the_same_weights(tmp_path, captioned_data, tiny_config):
-    from bmocap_jax.training.evaluator import load_evaluator, train_evaluator
-
-    cfg = dataclasses.replace(tiny_config, movement_steps=3, steps=4, save_every=100, eval_every=100, log_every=1)
-    straight = train_evaluator(captioned_data, tmp_path / "a", cfg, seed=1, progress=False)
-    train_evaluator(captioned_data, tmp_path / "b", dataclasses.replace(cfg, steps=1), seed=1, progress=False)
-    resumed = train_evaluator(captioned_data, tmp_path / "b", cfg, seed=1, progress=False)
-    assert '"event": "resume", "step": 4' in (tmp_path / "b" / "log.jsonl").read_text()
-    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), straight.params, resumed.params)
-    np.testing.assert_array_equal(straight.word_vectors, resumed.word_vectors)
-    assert load_evaluator(tmp_path / "b").fingerprint == straight.fingerprint
-    with pytest.raises(Exception, match="movement_steps"):
-        train_evaluator(captioned_data, tmp_path / "b", dataclasses.replace(cfg, movement_steps=5), seed=1, progress=False)
+def test_model_from_config_builds_the_sizes():
+    cfg = EvaluatorModelConfig(**SIZES)
+    model = ev.model_from_config(cfg)
+    assert model == ev.build_model(**SIZES)
+    shapes = ev.param_shapes(model)
+    assert shapes["text_encoder"]["pos_emb"]["kernel"].shape == (15, SIZES["dim_word"])
+    assert shapes["motion_encoder"]["gru"]["hidden"].shape == (2, SIZES["dim_motion_hidden"])
+    assert ev.model_from_config(EvaluatorModelConfig()) == ev.OFFICIAL

@@ -10,7 +10,6 @@ import pytest
 
 from bmocap_jax.evaluation import metrics
 
-
 # ------------------------------------------------------------------------------------------ MPJPE
 
 
@@ -21,7 +20,9 @@ def test_mpjpe_by_hand():
     pred[1, 2] = [0.0, 0.0, 0.012]  # 12 mm
     assert float(metrics.mpjpe(pred, true)) == pytest.approx((5 + 12) / 6, rel=1e-5)
     # Only frame 0 valid: (5 + 0 + 0) / 3.
-    assert float(metrics.mpjpe(pred, true, mask=np.array([True, False]))) == pytest.approx(5 / 3, rel=1e-5)
+    assert float(metrics.mpjpe(pred, true, mask=np.array([True, False]))) == pytest.approx(
+        5 / 3, rel=1e-5
+    )
 
 
 def test_mpjpe_root_alignment_removes_translation():
@@ -115,8 +116,11 @@ def test_r_precision_matches_numpy_reference_and_drops_last():
     # Shuffling by a key permutes pairs together: equal to the reference on the permuted order.
     key = jax.random.key(7)
     perm = np.asarray(jax.random.permutation(key, 100))
-    np.testing.assert_allclose(metrics.r_precision(text, motion, 32, 3, key=key),
-                               _numpy_r_precision(text[perm], motion[perm], 32, 3), atol=1e-12)
+    np.testing.assert_allclose(
+        metrics.r_precision(text, motion, 32, 3, key=key),
+        _numpy_r_precision(text[perm], motion[perm], 32, 3),
+        atol=1e-12,
+    )
     with pytest.raises(ValueError):
         metrics.r_precision(text[:10], motion[:10], 32)
 
@@ -124,7 +128,9 @@ def test_r_precision_matches_numpy_reference_and_drops_last():
 def test_mm_dist_matches_numpy():
     rng = np.random.default_rng(4)
     a, b = rng.normal(size=(64, 5)), rng.normal(size=(64, 5))
-    assert metrics.mm_dist(a, b) == pytest.approx(np.mean([np.linalg.norm(x - y) for x, y in zip(a, b)]))
+    assert metrics.mm_dist(a, b) == pytest.approx(
+        np.mean([np.linalg.norm(x - y) for x, y in zip(a, b)])
+    )
 
 
 # ------------------------------------------------------------------------ diversity, MM, CI, codes
@@ -143,10 +149,15 @@ def test_diversity_of_simplex_vertices_is_exact():
     expected = 2.0 * np.mean(first // 100 != second // 100)
     assert val == pytest.approx(expected, rel=1e-6)
     # Points on a circle of radius 1, all the same point but antipodes: distance exactly 2.
-    circle = np.stack([np.ones(301), np.zeros(301)], 1) * np.where(np.arange(301) % 2 == 0, 1, -1)[:, None]
+    circle = (
+        np.stack([np.ones(301), np.zeros(301)], 1)
+        * np.where(np.arange(301) % 2 == 0, 1, -1)[:, None]
+    )
     first = np.asarray(jax.random.choice(k1, 301, (300,), replace=False))
     second = np.asarray(jax.random.choice(k2, 301, (300,), replace=False))
-    assert metrics.diversity(circle, 300, key) == pytest.approx(2.0 * np.mean(first % 2 != second % 2), rel=1e-6)
+    assert metrics.diversity(circle, 300, key) == pytest.approx(
+        2.0 * np.mean(first % 2 != second % 2), rel=1e-6
+    )
 
 
 def test_diversity_uses_100_pairs_for_small_sets():
@@ -155,7 +166,9 @@ def test_diversity_uses_100_pairs_for_small_sets():
     k1, k2 = jax.random.split(key)
     first = np.asarray(jax.random.choice(k1, 250, (100,), replace=False))
     second = np.asarray(jax.random.choice(k2, 250, (100,), replace=False))
-    assert metrics.diversity(pts, 300, key) == pytest.approx(np.mean(np.abs(first - second)), rel=1e-6)
+    assert metrics.diversity(pts, 300, key) == pytest.approx(
+        np.mean(np.abs(first - second)), rel=1e-6
+    )
     with pytest.raises(ValueError):
         metrics.diversity(pts[:50], 300, key)
 
@@ -190,4 +203,6 @@ def test_codebook_utilization_and_perplexity():
     mask = np.array([[1, 1, 1, 1], [0, 0, 0, 0]], bool)
     assert metrics.codebook_utilization(codes, 8, mask) == pytest.approx(0.25)
     p = np.array([0.5, 0.25, 0.25])
-    assert metrics.perplexity([0, 0, 1, 2], 3) == pytest.approx(math.exp(-(p * np.log(p)).sum()), rel=1e-6)
+    assert metrics.perplexity([0, 0, 1, 2], 3) == pytest.approx(
+        math.exp(-(p * np.log(p)).sum()), rel=1e-6
+    )

@@ -31,9 +31,13 @@ def test_planted_feet_do_not_skate():
 def test_sliding_foot_skates_by_both_contact_rules():
     j = _standing()
     left_toe = topo.FOOT_JOINTS[1]
-    j[:, left_toe, 0] += np.arange(T) * 0.04  # 4 cm per frame = 0.8 m/s > 0.5 m/s, squared 0.0016 < 0.002
+    j[:, left_toe, 0] += (
+        np.arange(T) * 0.04
+    )  # 4 cm per frame = 0.8 m/s > 0.5 m/s, squared 0.0016 < 0.002
     per_clip = physics.physics_metrics(j)
-    assert float(per_clip["foot_skating"][0]) == pytest.approx(0.25)  # 1 of 4 foot joints, every step
+    assert float(per_clip["foot_skating"][0]) == pytest.approx(
+        0.25
+    )  # 1 of 4 foot joints, every step
     assert float(per_clip["contact_slide_speed"][0]) == pytest.approx(0.8 / 4, rel=1e-5)
     hml = physics.physics_metrics(j, contact="humanml3d")
     assert float(hml["foot_skating"][0]) == pytest.approx(0.25)

@@ -16,10 +16,24 @@ IDS = ("000000", "012314")
 # Max abs error per group of re-encoding released new_joints, as measured with the official code
 # (reference/humanml3d.md section 5); the residual sits in the last ~60 rows (smoothing edge).
 OFFICIAL_RESIDUAL = {
-    "012314": {"root_rot_velocity": 3.0e-4, "root_linear_velocity": 1.4e-4, "root_height": 3.6e-7, "ric": 6.8e-3,
-               "rot6d": 1.3e-2, "local_velocity": 4.1e-4, "foot_contact": 0.0},
-    "000000": {"root_rot_velocity": 4.2e-6, "root_linear_velocity": 9.2e-8, "root_height": 2.4e-7, "ric": 5.8e-5,
-               "rot6d": 2.0e-4, "local_velocity": 2.1e-6, "foot_contact": 0.0},
+    "012314": {
+        "root_rot_velocity": 3.0e-4,
+        "root_linear_velocity": 1.4e-4,
+        "root_height": 3.6e-7,
+        "ric": 6.8e-3,
+        "rot6d": 1.3e-2,
+        "local_velocity": 4.1e-4,
+        "foot_contact": 0.0,
+    },
+    "000000": {
+        "root_rot_velocity": 4.2e-6,
+        "root_linear_velocity": 9.2e-8,
+        "root_height": 2.4e-7,
+        "ric": 5.8e-5,
+        "rot6d": 2.0e-4,
+        "local_velocity": 2.1e-6,
+        "foot_contact": 0.0,
+    },
 }
 
 
@@ -36,7 +50,12 @@ def samples(humanml3d_samples):
 def test_layout_slices():
     lay = codec.LAYOUT
     assert lay.dim == 263 == codec.FEATURE_DIM
-    assert (lay.ric.start, lay.ric.stop, lay.rot6d.stop, lay.local_velocity.stop) == (4, 67, 193, 259)
+    assert (lay.ric.start, lay.ric.stop, lay.rot6d.stop, lay.local_velocity.stop) == (
+        4,
+        67,
+        193,
+        259,
+    )
     widths = [s.stop - s.start for s in lay.groups().values()]
     assert widths == [1, 2, 1, 63, 126, 66, 4] and sum(widths) == 263
     assert codec.FeatureLayout(21).dim == 251  # KIT-ML
@@ -79,14 +98,18 @@ def test_jax_encoder_matches_independent_numpy(samples):
         expected = ref.encode(joints, topo.TARGET_BONE_LENGTHS.astype(np.float64))
         ours = np.asarray(codec.encode(_padded(joints), length=len(joints)))[: len(joints) - 1]
         np.testing.assert_allclose(ours, expected, atol=2e-4)
-        decoded = np.asarray(codec.decode(np.pad(expected.astype(np.float32), ((0, 199 - len(expected)), (0, 0)))))
+        decoded = np.asarray(
+            codec.decode(np.pad(expected.astype(np.float32), ((0, 199 - len(expected)), (0, 0))))
+        )
         np.testing.assert_allclose(decoded[: len(expected)], ref.decode(expected), atol=1e-5)
 
 
 def test_padded_batch_equals_single_clips(samples):
     clips = [samples["000000"][0], samples["012314"][0]]
     n = max(c.shape[0] for c in clips) + 7
-    padded = np.stack([np.concatenate([c, np.zeros((n - c.shape[0], 22, 3), np.float32)]) for c in clips])
+    padded = np.stack(
+        [np.concatenate([c, np.zeros((n - c.shape[0], 22, 3), np.float32)]) for c in clips]
+    )
     lengths = np.array([c.shape[0] for c in clips], np.int32)
     feats, mask = codec.encode_batch(padded, lengths)
     for i, c in enumerate(clips):
@@ -103,7 +126,9 @@ def test_invariant_to_global_yaw_and_translation(samples, mode):
     joints = samples["012314"][0]
     q = rot.quat_about_axis(jnp.array([0.0, 1.0, 0.0]), 1.1)
     moved = np.asarray(rot.qrot(q, joints)) + np.array([3.0, 0.4, -2.0], np.float32)
-    np.testing.assert_allclose(codec.encode(moved, mode=mode), codec.encode(joints, mode=mode), atol=5e-5)
+    np.testing.assert_allclose(
+        codec.encode(moved, mode=mode), codec.encode(joints, mode=mode), atol=5e-5
+    )
 
 
 @pytest.mark.parametrize("mode", codec.MODES)
@@ -170,10 +195,16 @@ def test_smoothing_matches_scipy():
     from scipy.ndimage import gaussian_filter1d
 
     x = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
-    np.testing.assert_allclose(codec.smooth_nearest(jnp.asarray(x), 20.0), gaussian_filter1d(x, 20, axis=0, mode="nearest"), atol=1e-6)
+    np.testing.assert_allclose(
+        codec.smooth_nearest(jnp.asarray(x), 20.0),
+        gaussian_filter1d(x, 20, axis=0, mode="nearest"),
+        atol=1e-6,
+    )
     # with a length, frames past it are ignored (nearest boundary at the clip's own end)
     np.testing.assert_allclose(
-        codec.smooth_nearest(jnp.asarray(x), 5.0, length=30)[:30], gaussian_filter1d(x[:30], 5, axis=0, mode="nearest"), atol=1e-6
+        codec.smooth_nearest(jnp.asarray(x), 5.0, length=30)[:30],
+        gaussian_filter1d(x[:30], 5, axis=0, mode="nearest"),
+        atol=1e-6,
     )
 
 

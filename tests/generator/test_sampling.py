@@ -28,8 +28,18 @@ def forced_step(state, prev, position):
 
 
 def _run(**kw):
-    fn = jax.jit(lambda key: sampling.sample(forced_step, jnp.zeros((), jnp.int32), 4, max_tokens=6, end_token=END,
-                                             pad_token=PAD, key=key, **kw))
+    fn = jax.jit(
+        lambda key: sampling.sample(
+            forced_step,
+            jnp.zeros((), jnp.int32),
+            4,
+            max_tokens=6,
+            end_token=END,
+            pad_token=PAD,
+            key=key,
+            **kw,
+        )
+    )
     return [np.asarray(a) for a in fn(jax.random.key(0))]
 
 
@@ -74,7 +84,9 @@ def test_loop_stops_when_every_row_is_done():
         target = jnp.where(position == end_at, END, 2)
         return 50.0 * jax.nn.one_hot(target, V), state
 
-    tokens, lengths = jax.jit(lambda: sampling.sample(step, 0, 4, max_tokens=20, end_token=END, pad_token=PAD))()
+    tokens, lengths = jax.jit(
+        lambda: sampling.sample(step, 0, 4, max_tokens=20, end_token=END, pad_token=PAD)
+    )()
     jax.block_until_ready(tokens)
     assert calls == [0, 1, 2, 3]  # every row is done after step 3: no call up to max_tokens = 20
     np.testing.assert_array_equal(np.asarray(lengths), [3, 1, 2, 1])  # row 1: END first -> [1]
@@ -89,20 +101,31 @@ def test_categorical_uses_fold_in_per_step_and_compiles_once():
 
     @chex.assert_max_traces(n=1)
     def run(key):
-        return sampling.sample(step, 0, 3, max_tokens=5, end_token=END, pad_token=PAD, key=key, greedy=False)
+        return sampling.sample(
+            step, 0, 3, max_tokens=5, end_token=END, pad_token=PAD, key=key, greedy=False
+        )
 
     fn = jax.jit(run)
     key = jax.random.key(7)
     tokens, lengths = fn(key)
-    want = np.stack([np.asarray(jax.random.categorical(jax.random.fold_in(key, k), jnp.broadcast_to(logits, (3, V))))
-                     for k in range(5)], axis=1)
+    want = np.stack(
+        [
+            np.asarray(
+                jax.random.categorical(jax.random.fold_in(key, k), jnp.broadcast_to(logits, (3, V)))
+            )
+            for k in range(5)
+        ],
+        axis=1,
+    )
     np.testing.assert_array_equal(np.asarray(tokens), want)
     np.testing.assert_array_equal(np.asarray(lengths), [5, 5, 5])
     other, _ = fn(jax.random.key(8))
     assert not np.array_equal(np.asarray(other), np.asarray(tokens))
 
 
-CFG = gpt.GPTConfig(num_codes=16, embed_dim=32, clip_dim=8, block_size=9, num_layers=1, n_head=4, fc_rate=2)
+CFG = gpt.GPTConfig(
+    num_codes=16, embed_dim=32, clip_dim=8, block_size=9, num_layers=1, n_head=4, fc_rate=2
+)
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +142,11 @@ def test_cached_steps_equal_the_full_forward(tiny):
     full = np.asarray(gpt.logits(params, clip, idx, model))
     cache = gpt.init_cache(model, 3)
     prev = jnp.zeros((3,), jnp.int32)
-    step = jax.jit(lambda p, c, pos, cache: model.apply({"params": params}, p, c, pos, cache, method=type(model).step))
+    step = jax.jit(
+        lambda p, c, pos, cache: model.apply(
+            {"params": params}, p, c, pos, cache, method=type(model).step
+        )
+    )
     for pos in range(9):
         out, cache = step(prev, clip, jnp.asarray(pos), cache)
         np.testing.assert_allclose(np.asarray(out), full[:, pos], atol=2e-5, rtol=0)
@@ -137,8 +164,13 @@ def test_causality_positional_table_and_dropout(tiny):
     np.testing.assert_array_equal(a[:, :5], b[:, :5])  # position j sees tokens < j only
     assert np.abs(a[:, 5:] - b[:, 5:]).max() > 0
     table = gpt.sinusoid_table(9, 32)
-    np.testing.assert_allclose(table[3, 0::2], np.sin(3 * np.exp(-np.arange(0, 32, 2) * np.log(1e4) / 32)), atol=1e-6)
-    np.testing.assert_allclose(table[3, 1::2], np.cos(3 * np.exp(-np.arange(0, 32, 2) * np.log(1e4) / 32)), atol=1e-6)
+    np.testing.assert_allclose(
+        table[3, 0::2], np.sin(3 * np.exp(-np.arange(0, 32, 2) * np.log(1e4) / 32)), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        table[3, 1::2], np.cos(3 * np.exp(-np.arange(0, 32, 2) * np.log(1e4) / 32)), atol=1e-6
+    )
+
     def train_mode(m):
         return jax.jit(lambda c, i: m.apply({"params": params}, c, i, deterministic=False,
                                             rngs={"dropout": jax.random.key(0)}))(clip, idx)

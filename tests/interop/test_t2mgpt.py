@@ -16,16 +16,18 @@ import pytest
 from bmocap_jax.configs import tokenizer as tc
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.generator import gpt as gpt_lib
+from bmocap_jax.infra.state import TrainState, count_params
 from bmocap_jax.interop import t2mgpt
 from bmocap_jax.tokenizer import steps
-from bmocap_jax.training.state import TrainState, count_params
 
 torch = pytest.importorskip("torch")
 
 from tests.torch_reference import t2mgpt as ref  # noqa: E402  (needs torch)
 
 VQ_TINY = dict(num_codes=64, code_dim=16, width=32, down_t=2, depth=3)
-GPT_TINY = dict(num_codes=16, embed_dim=64, clip_dim=16, block_size=11, num_layers=2, n_head=4, fc_rate=2)
+GPT_TINY = dict(
+    num_codes=16, embed_dim=64, clip_dim=16, block_size=11, num_layers=2, n_head=4, fc_rate=2
+)
 PARITY: dict[str, float] = {}  # measured max errors (printed at the end of the module)
 
 
@@ -75,22 +77,31 @@ def _motion(shape, seed=0):
 
 def test_vq_codes_identical_and_decode_close(vq_torch, files):
     vq = t2mgpt.load_vqvae(files / "net_last.pth")
-    assert (vq.config.num_codes, vq.config.code_dim, vq.config.width, vq.config.down_t, vq.config.depth,
-            vq.config.stride_t, vq.config.input_dim) == (64, 16, 32, 2, 3, 2, 263)
+    assert (
+        vq.config.model.num_codes,
+        vq.config.model.code_dim,
+        vq.config.model.width,
+        vq.config.model.down_t,
+        vq.config.model.depth,
+        vq.config.model.stride_t,
+        vq.config.model.input_dim,
+    ) == (64, 16, 32, 2, 3, 2, 263)
     for shape in ((3, 64, 263), (2, 40, 263)):  # several clips per call
         x = _motion(shape, seed=shape[1])
         with torch.no_grad():
             want = vq_torch.encode(torch.from_numpy(x)).numpy()
             want_rec = vq_torch.forward_decoder(torch.from_numpy(want)).numpy()
-        codes = np.asarray(vq.encode(x))
+        codes = np.asarray(vq.encode_normalized(x))
         assert codes.dtype == np.int32 and codes.shape == (shape[0], shape[1] // 4)
         assert len(np.unique(want)) > 8  # a meaningful assignment, not one code everywhere
         np.testing.assert_array_equal(codes, want)
-        rec = np.asarray(vq.decode(want))
+        rec = np.asarray(vq.decode_normalized(want))
         err = float(np.abs(rec - want_rec).max())
         PARITY["vq decode max abs"] = max(PARITY.get("vq decode max abs", 0.0), err)
         assert rec.shape == shape and err < 1e-4
-    np.testing.assert_array_equal(np.asarray(vq.encode(x[0])), want[0])  # a single (T, 263) clip
+    np.testing.assert_array_equal(
+        np.asarray(vq.encode_normalized(x[0])), want[0]
+    )  # a single (T, 263) clip
 
 
 def test_transformer_logits_full_short_and_empty(gpt_torch, files):
@@ -145,11 +156,17 @@ def _zeros_like_shapes(shapes: dict) -> dict:
     return {k: np.broadcast_to(np.float32(0), s) for k, s in shapes.items()}  # no memory
 
 
-@pytest.mark.parametrize("kw, entries", [
-    (dict(num_codes=2048), 67),  # the paper's tokenizer
-    (dict(num_codes=512), 67),  # T2M-GPT's released tokenizer
-    (dict(input_dim=251, num_codes=32, code_dim=8, width=24, down_t=3, depth=2), None),  # KIT-sized variant
-])
+@pytest.mark.parametrize(
+    "kw, entries",
+    [
+        (dict(num_codes=2048), 67),  # the paper's tokenizer
+        (dict(num_codes=512), 67),  # T2M-GPT's released tokenizer
+        (
+            dict(input_dim=251, num_codes=32, code_dim=8, width=24, down_t=3, depth=2),
+            None,
+        ),  # KIT-sized variant
+    ],
+)
 def test_vq_layout_names_and_shapes_without_a_forward(kw, entries):
     with torch.device("meta"):
         net = ref.HumanVQVAE(**kw)
@@ -162,7 +179,9 @@ def test_vq_layout_names_and_shapes_without_a_forward(kw, entries):
     assert t2mgpt.vq_expected_shapes(cfg) == shapes
     converted, _ = t2mgpt.convert_vq_state_dict(_zeros_like_shapes(shapes))
     model = steps.build_model(cfg, tc.QuantizerConfig())
-    abstract = jax.eval_shape(lambda: model.init({"params": jax.random.key(0)}, jnp.zeros((1, 64, cfg.input_dim))))
+    abstract = jax.eval_shape(
+        lambda: model.init({"params": jax.random.key(0)}, jnp.zeros((1, 64, cfg.input_dim)))
+    )
     got = jax.tree.map(lambda a: a.shape, converted["params"])
     assert got == jax.tree.map(lambda a: a.shape, abstract["params"])
     assert converted["codebook_raw"].shape == abstract["codebook"]["quantizer"]["codewords"].shape
@@ -172,7 +191,9 @@ def test_vq_layout_names_and_shapes_without_a_forward(kw, entries):
 
 def test_readme_transformer_names_and_shapes_without_a_forward():
     with torch.device("meta"):
-        net = ref.Text2MotionTransformer()  # the README command: K 512, E 1024, block 51, 9 + 9 layers, 16 heads
+        net = (
+            ref.Text2MotionTransformer()
+        )  # the README command: K 512, E 1024, block 51, 9 + 9 layers, 16 heads
     shapes = _shapes(net)
     assert len(shapes) == 314 and sum(p.numel() for p in net.parameters()) == 228_415_488
     sd = _zeros_like_shapes(shapes)
@@ -190,7 +211,9 @@ def test_readme_transformer_names_and_shapes_without_a_forward():
     assert set(shapes) - set(t2mgpt.gpt_name_map(cfg)) == set(t2mgpt.gpt_dropped(cfg))
 
 
-def test_bad_checkpoints_list_missing_unexpected_and_misshaped(vq_torch, gpt_torch, files, tmp_path):
+def test_bad_checkpoints_list_missing_unexpected_and_misshaped(
+    vq_torch, gpt_torch, files, tmp_path
+):
     sd = {k: v.numpy() for k, v in vq_torch.state_dict().items()}
     sd.pop("vqvae.decoder.model.6.bias")
     sd["vqvae.decoder.model.9.weight"] = np.zeros((3, 3, 3), np.float32)
@@ -201,7 +224,9 @@ def test_bad_checkpoints_list_missing_unexpected_and_misshaped(vq_torch, gpt_tor
     assert "net_last.pth" in msg
     assert "missing (1): vqvae.decoder.model.6.bias" in msg
     assert "unexpected (1): vqvae.decoder.model.9.weight" in msg
-    assert "vqvae.encoder.model.2.1.model.1.conv2.weight: (32, 32, 3) != expected (32, 32, 1)" in msg
+    assert (
+        "vqvae.encoder.model.2.1.model.1.conv2.weight: (32, 32, 3) != expected (32, 32, 1)" in msg
+    )
 
     gsd = {k: v.numpy() for k, v in gpt_torch[0].state_dict().items()}
     gsd.pop("trans_head.ln_f.bias")
@@ -210,7 +235,9 @@ def test_bad_checkpoints_list_missing_unexpected_and_misshaped(vq_torch, gpt_tor
     with pytest.raises(DataError) as err:
         t2mgpt.convert_gpt_state_dict(gsd, "net_best_fid.pth", n_head=4)
     msg = str(err.value)
-    assert "missing (1): trans_head.ln_f.bias" in msg and "unexpected (1): trans_head.head.bias" in msg
+    assert (
+        "missing (1): trans_head.ln_f.bias" in msg and "unexpected (1): trans_head.head.bias" in msg
+    )
     assert "trans_base.blocks.0.attn.key.weight: (64, 32) != expected (64, 64)" in msg
 
     gsd = {k: v.numpy().copy() for k, v in gpt_torch[0].state_dict().items()}
@@ -226,15 +253,30 @@ def test_bad_checkpoints_list_missing_unexpected_and_misshaped(vq_torch, gpt_tor
         t2mgpt.default_n_head(48)  # shapes never show the head count
 
 
-def test_converted_folder_round_trip_without_torch(vq_torch, gpt_torch, files, tmp_path, monkeypatch):
+def test_converted_folder_round_trip_without_torch(
+    vq_torch, gpt_torch, files, tmp_path, monkeypatch
+):
     out = tmp_path / "converted"
     t2mgpt.convert(out, vq=files / "net_last.pth", meta=files / "meta")
-    manifest = t2mgpt.convert(out, trans=files / "net_best_fid.pth", n_head=4)  # adds a part, keeps the others
-    assert manifest["vqvae"] and manifest["normalizer"] and manifest["transformer"]["model"]["n_head"] == 4
-    assert manifest["vqvae"]["source"]["file"] == "net_last.pth" and len(manifest["vqvae"]["source"]["sha256"]) == 64
+    manifest = t2mgpt.convert(
+        out, trans=files / "net_best_fid.pth", n_head=4
+    )  # adds a part, keeps the others
+    assert (
+        manifest["vqvae"]
+        and manifest["normalizer"]
+        and manifest["transformer"]["model"]["n_head"] == 4
+    )
+    assert (
+        manifest["vqvae"]["source"]["file"] == "net_last.pth"
+        and len(manifest["vqvae"]["source"]["sha256"]) == 64
+    )
     assert "trans_base.pos_embedding.weight" in manifest["transformer"]["dropped"]
-    assert sorted(p.name for p in out.iterdir()) == ["normalizer.safetensors", "t2mgpt.json", "transformer.safetensors",
-                                                     "vqvae.safetensors"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "normalizer.safetensors",
+        "t2mgpt.json",
+        "transformer.safetensors",
+        "vqvae.safetensors",
+    ]
     x = _motion((2, 48, 263), seed=9)
     net, clip = gpt_torch
     idx = np.random.default_rng(1).integers(0, 16, size=(2, 6))
@@ -242,32 +284,44 @@ def test_converted_folder_round_trip_without_torch(vq_torch, gpt_torch, files, t
         want_codes = vq_torch.encode(torch.from_numpy(x)).numpy()
         want_rec = vq_torch.forward_decoder(torch.from_numpy(want_codes)).numpy()
         want_logits = net(torch.from_numpy(idx), clip[:2]).numpy()
-    want_tokens = np.asarray(t2mgpt.load_transformer(files / "net_best_fid.pth", n_head=4).sample(clip.numpy())[0])
+    want_tokens = np.asarray(
+        t2mgpt.load_transformer(files / "net_best_fid.pth", n_head=4).sample(clip.numpy())[0]
+    )
 
     monkeypatch.setitem(sys.modules, "torch", None)  # any torch import now fails
     with pytest.raises(DataError, match="needs PyTorch"):
         t2mgpt.load_vqvae(files / "net_last.pth")
     vq = t2mgpt.load_vqvae(out)
-    np.testing.assert_array_equal(np.asarray(vq.encode(x)), want_codes)
-    np.testing.assert_allclose(np.asarray(vq.decode(want_codes)), want_rec, atol=1e-4, rtol=0)
+    np.testing.assert_array_equal(np.asarray(vq.encode_normalized(x)), want_codes)
+    np.testing.assert_allclose(
+        np.asarray(vq.decode_normalized(want_codes)), want_rec, atol=1e-4, rtol=0
+    )
     cb = vq.variables["codebook"]["quantizer"]
-    np.testing.assert_array_equal(np.asarray(cb["codewords"]), vq_torch.vqvae.quantizer.codebook.numpy())
+    np.testing.assert_array_equal(
+        np.asarray(cb["codewords"]), vq_torch.vqvae.quantizer.codebook.numpy()
+    )
     assert bool(cb["initialized"]) and np.all(np.asarray(cb["ema_count"]) == 1.0)
     np.testing.assert_array_equal(np.asarray(cb["ema_sum"]), np.asarray(cb["codewords"]))
     mean, std = np.load(files / "meta" / "mean.npy"), np.load(files / "meta" / "std.npy")
     np.testing.assert_array_equal(np.asarray(vq.normalizer.mean), mean)
     np.testing.assert_array_equal(np.asarray(vq.normalizer.std), std)
     raw = x * std + mean  # unnormalised features through the project's Tokenizer
-    np.testing.assert_array_equal(vq.as_tokenizer().encode(raw), want_codes)
+    np.testing.assert_array_equal(vq.encode_raw(raw), want_codes)
     gpt = t2mgpt.load_transformer(out)
-    np.testing.assert_allclose(np.asarray(gpt.logits(clip[:2].numpy(), idx)), want_logits, atol=1e-4, rtol=0)
+    np.testing.assert_allclose(
+        np.asarray(gpt.logits(clip[:2].numpy(), idx)), want_logits, atol=1e-4, rtol=0
+    )
     tokens, lengths = gpt.sample(clip.numpy())
     np.testing.assert_array_equal(np.asarray(tokens), want_tokens)
-    motions, frames = vq.decode_samples(tokens, lengths)  # PAD is masked: each row as if alone
-    assert motions.shape == (8, 40, 263) and np.all(np.asarray(frames).sum(1) == 4 * np.asarray(lengths))
+    motions, frames = vq.decode_samples_normalized(
+        tokens, lengths
+    )  # PAD is masked: each row as if alone
+    assert motions.shape == (8, 40, 263) and np.all(
+        np.asarray(frames).sum(1) == 4 * np.asarray(lengths)
+    )
     for i in (0, 6, 7):
         n = int(lengths[i])
-        alone = np.asarray(vq.decode(np.asarray(tokens)[i, :n]))
+        alone = np.asarray(vq.decode_normalized(np.asarray(tokens)[i, :n]))
         np.testing.assert_allclose(np.asarray(motions)[i, : 4 * n], alone, atol=1e-5, rtol=0)
 
 
@@ -275,15 +329,18 @@ def _tiny_evaluator(folder: Path) -> tuple[Path, Path]:
     from tests.torch_reference import t2m_evaluator as eref
 
     torch.manual_seed(0)
-    movement, motion, text = eref.build(dim_word=12, mov_hidden=16, mov_latent=20, text_hidden=24, motion_hidden=28,
-                                        coemb=10)
+    movement, motion, text = eref.build(
+        dim_word=12, mov_hidden=16, mov_latent=20, text_hidden=24, motion_hidden=28, coemb=10
+    )
     ckpt = folder / "finest.tar"
     torch.save({"text_encoder": text.state_dict(), "motion_encoder": motion.state_dict(),
                 "movement_encoder": movement.state_dict(), "epoch": 1, "iter": 2}, ckpt)
     glove = folder / "glove"
     glove.mkdir()
     words = ["sos", "eos", "unk", "walk"]
-    np.save(glove / "our_vab_data.npy", np.random.default_rng(0).normal(size=(4, 12)).astype(np.float32))
+    np.save(
+        glove / "our_vab_data.npy", np.random.default_rng(0).normal(size=(4, 12)).astype(np.float32)
+    )
     with open(glove / "our_vab_words.pkl", "wb") as f:
         pickle.dump(words, f)
     with open(glove / "our_vab_idx.pkl", "wb") as f:
@@ -297,9 +354,25 @@ def test_cli_import_everything_and_clear_errors(files, tmp_path, capsys):
 
     ckpt, glove = _tiny_evaluator(tmp_path)
     out = tmp_path / "t2mgpt"
-    status = main(["import-t2mgpt", "--vq", str(files / "net_last.pth"), "--trans", str(files / "net_best_fid.pth"),
-                   "--n-head", "4", "--evaluator", str(ckpt), "--glove", str(glove), "--meta", str(files / "meta"),
-                   "--out", str(out)])
+    status = main(
+        [
+            "import-t2mgpt",
+            "--vq",
+            str(files / "net_last.pth"),
+            "--trans",
+            str(files / "net_best_fid.pth"),
+            "--n-head",
+            "4",
+            "--evaluator",
+            str(ckpt),
+            "--glove",
+            str(glove),
+            "--meta",
+            str(files / "meta"),
+            "--out",
+            str(out),
+        ]
+    )
     assert status == 0
     printed = capsys.readouterr().out
     assert "vqvae: K 64" in printed and "4 heads (given" in printed
@@ -308,8 +381,17 @@ def test_cli_import_everything_and_clear_errors(files, tmp_path, capsys):
     ev = read_evaluator(out / "evaluator")
     assert ev.model.dim_motion_hidden == 28 and ev.mean is not None
 
-    status = main(["import-t2mgpt", "--trans", str(tmp_path / "missing.pth"), "--evaluator", str(ckpt),
-                   "--out", str(tmp_path / "bad")])
+    status = main(
+        [
+            "import-t2mgpt",
+            "--trans",
+            str(tmp_path / "missing.pth"),
+            "--evaluator",
+            str(ckpt),
+            "--out",
+            str(tmp_path / "bad"),
+        ]
+    )
     err = capsys.readouterr().err
     assert status == 2
     assert "missing.pth: file not found" in err and "--evaluator needs --glove" in err
@@ -317,41 +399,67 @@ def test_cli_import_everything_and_clear_errors(files, tmp_path, capsys):
 
 
 def test_fine_tuning_from_converted_weights_keeps_the_codebook(vq_torch, files, tmp_path):
-    from bmocap_jax.training import tokenizer as driver
+    from bmocap_jax.stages import tokenizer as driver
 
     out = t2mgpt.convert(tmp_path / "converted", vq=files / "net_last.pth")
     assert out["vqvae"]
-    cfg = tc.get_config("cpu_small", ["model.width=32", "model.code_dim=16", "model.num_codes=64", "model.depth=3",
-                                      "data.normalization=evaluator", "data.window=32", "data.batch_size=4"])
+    cfg = tc.get_config(
+        "cpu_small",
+        [
+            "model.width=32",
+            "model.code_dim=16",
+            "model.num_codes=64",
+            "model.depth=3",
+            "data.normalization=evaluator",
+            "data.window=32",
+            "data.batch_size=4",
+        ],
+    )
     model = steps.build_model(cfg.model, cfg.quantizer)
     tx = steps.make_optimizer(cfg.optim)
-    zeros = jax.tree.map(jnp.zeros_like, t2mgpt.load_vqvae(tmp_path / "converted").variables["params"])
-    fresh = TrainState.create(zeros, tx, {})  # what train() passes: a fresh state of the same shapes
+    zeros = jax.tree.map(
+        jnp.zeros_like, t2mgpt.load_vqvae(tmp_path / "converted").variables["params"]
+    )
+    fresh = TrainState.create(
+        zeros, tx, {}
+    )  # what train() passes: a fresh state of the same shapes
     state, _ = driver._init_from(tmp_path / "converted", fresh, cfg)
     assert not np.array_equal(np.asarray(state.params["decoder"]["model_0"]["kernel"]),
                               np.asarray(fresh.params["decoder"]["model_0"]["kernel"]))
     loaded = np.asarray(state.collections["codebook"]["quantizer"]["codewords"])
     np.testing.assert_array_equal(loaded, vq_torch.vqvae.quantizer.codebook.numpy())
-    batch = {"features": jnp.asarray(_motion((4, 32, 263), seed=4)), "source": jnp.zeros((4,), jnp.int32)}
-    new, metrics = jax.jit(lambda s, b: steps.train_step(s, b, model=model, tx=tx, loss=cfg.loss, seed=0))(state, batch)
+    batch = {
+        "features": jnp.asarray(_motion((4, 32, 263), seed=4)),
+        "source": jnp.zeros((4,), jnp.int32),
+    }
+    new, metrics = jax.jit(
+        lambda s, b: steps.train_step(s, b, model=model, tx=tx, loss=cfg.loss, seed=0)
+    )(state, batch)
     cb = jax.tree.map(np.asarray, new.collections["codebook"]["quantizer"])
     assert bool(cb["initialized"]) and int(new.step) == 1
     codes = np.asarray(steps.encode(state.variables(), batch["features"], None, model)).reshape(-1)
     hits = np.bincount(codes, minlength=64)
     mu = cfg.quantizer.mu
-    # EMA from the loaded codebook: untouched codes keep mu x codebook (a re-initialisation would not)
+    # EMA from the loaded codebook: untouched codes keep mu x codebook (a re-initialisation would
+    # not)
     np.testing.assert_allclose(cb["ema_sum"][hits == 0], mu * loaded[hits == 0], rtol=1e-6)
     np.testing.assert_allclose(cb["ema_count"], mu + (1 - mu) * hits, rtol=1e-6)
     live = cb["ema_count"] >= 1.0
     assert live.any() and (~live).any()
-    np.testing.assert_allclose(cb["codewords"][live], cb["ema_sum"][live] / cb["ema_count"][live, None], rtol=1e-5)
+    np.testing.assert_allclose(
+        cb["codewords"][live], cb["ema_sum"][live] / cb["ema_count"][live, None], rtol=1e-5
+    )
     assert np.isfinite(float(metrics["loss"]))
 
     with pytest.raises(ConfigError, match="num_codes"):
-        driver._init_from(tmp_path / "converted", fresh, tc.apply_overrides(cfg, ["model.num_codes=128"]))
+        driver._init_from(
+            tmp_path / "converted", fresh, tc.apply_overrides(cfg, ["model.num_codes=128"])
+        )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        driver._init_from(files / "net_last.pth", fresh, tc.apply_overrides(cfg, ["data.normalization=dataset"]))
+        driver._init_from(
+            files / "net_last.pth", fresh, tc.apply_overrides(cfg, ["data.normalization=dataset"])
+        )
     assert any("normalisation" in str(w.message) for w in caught)
 
 

@@ -95,7 +95,15 @@ def encode(joints: np.ndarray, target_lengths: np.ndarray) -> np.ndarray:
     rot6d = np.concatenate([local[..., :, 0], local[..., :, 1]], axis=-1).reshape(n, -1)
     local_vel = np.einsum("tij,tkj->tki", heading[:-1], g[1:] - g[:-1]).reshape(n - 1, -1)
     return np.concatenate(
-        [yaw_rate[:, None], root_step, g[:-1, 0, 1:2], ric[:-1].reshape(n - 1, -1), rot6d[:-1], local_vel, contacts],
+        [
+            yaw_rate[:, None],
+            root_step,
+            g[:-1, 0, 1:2],
+            ric[:-1].reshape(n - 1, -1),
+            rot6d[:-1],
+            local_vel,
+            contacts,
+        ],
         axis=-1,
     )
 

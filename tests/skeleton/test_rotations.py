@@ -28,13 +28,17 @@ def test_qrot_matches_scipy_and_matrix():
     v = RNG.normal(size=(64, 3)).astype(np.float32)
     expected = Rotation.from_quat(q[:, [1, 2, 3, 0]]).apply(v)  # scipy is scalar-last
     np.testing.assert_allclose(rot.qrot(q, v), expected, atol=2e-6)
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", rot.quat_to_matrix(q), v), expected, atol=2e-6)
+    np.testing.assert_allclose(
+        np.einsum("nij,nj->ni", rot.quat_to_matrix(q), v), expected, atol=2e-6
+    )
 
 
 def test_qrot_known_value():
     """Rotating +Z by 0.5 rad about +Y gives (sin 0.5, 0, cos 0.5)."""
     q = rot.quat_about_axis(jnp.array([0.0, 1.0, 0.0]), 0.5)
-    np.testing.assert_allclose(rot.qrot(q, jnp.array([0.0, 0.0, 1.0])), [np.sin(0.5), 0, np.cos(0.5)], atol=1e-7)
+    np.testing.assert_allclose(
+        rot.qrot(q, jnp.array([0.0, 0.0, 1.0])), [np.sin(0.5), 0, np.cos(0.5)], atol=1e-7
+    )
 
 
 def test_matrix_quat_round_trip_all_branches():
@@ -56,7 +60,9 @@ def test_cont6d_round_trip_and_gram_schmidt():
     np.testing.assert_allclose(rot.cont6d_to_matrix(d6), m, atol=2e-6)
     noisy = d6 * 1.7 + 0.01 * RNG.normal(size=d6.shape)
     mat = np.asarray(rot.cont6d_to_matrix(noisy))
-    np.testing.assert_allclose(mat @ np.swapaxes(mat, -1, -2), np.broadcast_to(np.eye(3), mat.shape), atol=2e-6)
+    np.testing.assert_allclose(
+        mat @ np.swapaxes(mat, -1, -2), np.broadcast_to(np.eye(3), mat.shape), atol=2e-6
+    )
     np.testing.assert_allclose(np.linalg.det(mat), 1.0, atol=2e-6)
 
 

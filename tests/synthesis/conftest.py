@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bmocap_jax.data import pose_prior as prior_data
+from bmocap_jax.stages import pose_prior as prior_data
 from tests.synthesis import numpy_prior
 
 CLIPS = ("000000", "012314")
@@ -24,7 +24,9 @@ def np_prior(pose_prior_dir):
 
 @pytest.fixture(scope="session")
 def clip_joints(humanml3d_samples) -> dict[str, np.ndarray]:
-    return {c: np.load(humanml3d_samples / "new_joints" / f"{c}.npy").astype(np.float32) for c in CLIPS}
+    return {
+        c: np.load(humanml3d_samples / "new_joints" / f"{c}.npy").astype(np.float32) for c in CLIPS
+    }
 
 
 @pytest.fixture(scope="session")

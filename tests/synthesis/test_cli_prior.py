@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bmocap_jax.cli.main import main
-from bmocap_jax.data import pose_prior as prior_data
+from bmocap_jax.stages import pose_prior as prior_data
 
 
 def test_check_akhter17_and_humanml22(tmp_path, pose_prior_dir, clip_joints, capsys, monkeypatch):
@@ -19,7 +19,20 @@ def test_check_akhter17_and_humanml22(tmp_path, pose_prior_dir, clip_joints, cap
     monkeypatch.setenv(prior_data.ENV_VAR, str(pose_prior_dir))
     np.save(tmp_path / "clip.npy", clip_joints["012314"])
     capsys.readouterr()
-    assert main(["prior", "check", str(tmp_path / "clip.npy"), "--skeleton", "humanml22", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "prior",
+                "check",
+                str(tmp_path / "clip.npy"),
+                "--skeleton",
+                "humanml22",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     flags = np.load(out)
     assert flags.shape == (170, 13)
     text = capsys.readouterr().out
@@ -33,7 +46,17 @@ def test_check_rejects_bad_input(tmp_path, pose_prior_dir, capsys, monkeypatch):
     assert rc == 2 and "expected (N, 22, 3)" in capsys.readouterr().err
     monkeypatch.delenv(prior_data.ENV_VAR, raising=False)
     np.save(tmp_path / "ok.npy", np.zeros((3, 17)))
-    rc = main(["prior", "check", str(tmp_path / "ok.npy"), "--skeleton", "akhter17", "--out", str(tmp_path / "f.npy")])
+    rc = main(
+        [
+            "prior",
+            "check",
+            str(tmp_path / "ok.npy"),
+            "--skeleton",
+            "akhter17",
+            "--out",
+            str(tmp_path / "f.npy"),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "BMOCAP_POSE_PRIOR_DIR" in err and "--prior fallback" in err
     assert not (tmp_path / "f.npy").exists()

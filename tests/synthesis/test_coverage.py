@@ -27,7 +27,11 @@ def test_statistics_on_handmade_histograms():
     assert cov.js_divergence(p, q) == pytest.approx(0.5 * math.log(2))
     assert cov.total_variation(p, q) == pytest.approx(0.5)
     assert cov.expansion(p, q) == pytest.approx(0.5)  # 1 new cell / 2 original cells
-    assert cov.js_divergence(p, p) == 0.0 and cov.total_variation(p, p) == 0.0 and cov.expansion(p, p) == 0.0
+    assert (
+        cov.js_divergence(p, p) == 0.0
+        and cov.total_variation(p, p) == 0.0
+        and cov.expansion(p, p) == 0.0
+    )
     disjoint = _hist({(100, 50): 2})
     assert cov.js_divergence(disjoint, q) == pytest.approx(math.log(2))
     assert cov.total_variation(disjoint, q) == pytest.approx(1.0)
@@ -57,7 +61,11 @@ def test_histograms_match_hand_binning(real_poses, prior):
     poses, _ = real_poses
     hist = cov.bone_histograms(poses, prior.frame_spec)  # one padded chunk
     assert hist.shape == (21, 121, 61) and (hist.sum(axis=(1, 2)) == len(poses)).all()
-    flat = np.asarray(jax.jit(lambda j: bones.direction_bins(bones.coverage_directions(j, prior.frame_spec)))(poses))
+    flat = np.asarray(
+        jax.jit(lambda j: bones.direction_bins(bones.coverage_directions(j, prior.frame_spec)))(
+            poses
+        )
+    )
     for k in (0, 14, 20):
         expect = np.bincount(flat[:, k], minlength=121 * 61).reshape(121, 61)
         np.testing.assert_array_equal(hist[k], expect)
@@ -79,8 +87,19 @@ def test_coverage_command(tmp_path, humanml3d_samples, pose_prior_dir, clip_join
     syn = tmp_path / "syn.npy"
     np.save(syn, clip_joints["012314"][::2][None])  # (1, T, 22, 3)
     out = tmp_path / "report"
-    rc = main(["coverage", str(humanml3d_samples), str(syn), "--out", str(out), "--prior-dir", str(pose_prior_dir),
-               "--bones", "right_wrist"])
+    rc = main(
+        [
+            "coverage",
+            str(humanml3d_samples),
+            str(syn),
+            "--out",
+            str(out),
+            "--prior-dir",
+            str(pose_prior_dir),
+            "--bones",
+            "right_wrist",
+        ]
+    )
     assert rc == 0
     csv = (out / "coverage.csv").read_text().splitlines()
     assert len(csv) == 23 and csv[0] == "index,bone,js,tv,expansion"

@@ -55,7 +55,10 @@ def _children(prior, parents, params, keys, i=3, j=200):
     poses, dirs, lengths = parents
     father = (dirs[i], lengths[i], bones.torso_of(poses[i]))
     mother = (dirs[j], lengths[j], bones.torso_of(poses[j]))
-    return [np.asarray(x) for x in _children_batch(keys, father, mother, ev.step_params(params), prior.frame_spec)]
+    return [
+        np.asarray(x)
+        for x in _children_batch(keys, father, mother, ev.step_params(params), prior.frame_spec)
+    ]
 
 
 def test_defaults_are_the_papers():
@@ -81,8 +84,12 @@ def test_crossover_swaps_subtree_on_other_parents_lengths(prior, parents):
         np.testing.assert_allclose(cdirs[:, c], expect, atol=1e-6)
         # Rebuilt on the other parent's limb lengths, with the base parent's torso (up to the
         # vertical ground shift), and the stored directions are the rebuilt pose's directions.
-        rdirs, rlengths = (np.asarray(a) for a in jax.jit(bones.to_local)(joints[:, c], prior.frame_spec))
-        np.testing.assert_allclose(rlengths, np.broadcast_to(lengths[other], rlengths.shape), rtol=1e-5)
+        rdirs, rlengths = (
+            np.asarray(a) for a in jax.jit(bones.to_local)(joints[:, c], prior.frame_spec)
+        )
+        np.testing.assert_allclose(
+            rlengths, np.broadcast_to(lengths[other], rlengths.shape), rtol=1e-5
+        )
         np.testing.assert_allclose(rdirs, cdirs[:, c], atol=2e-5)
         torso = joints[:, c][:, list(bones.TORSO_JOINTS)]
         ref = poses[base][list(bones.TORSO_JOINTS)]
@@ -107,7 +114,9 @@ def test_mutation_statistics():
     swap = np.array([True] * 6 + [False] * 7)
     params = ev.EvolutionParams()
     keys = jax.random.split(jax.random.key(1), 4000)
-    apply, axis, angle = (np.asarray(a) for a in jax.vmap(lambda k: ev.sample_mutation(k, swap, params))(keys))
+    apply, axis, angle = (
+        np.asarray(a) for a in jax.vmap(lambda k: ev.sample_mutation(k, swap, params))(keys)
+    )
     assert not apply[:, ~swap].any()
     assert abs(apply[:, swap].mean() - 0.8) < 0.02
     assert abs(np.degrees(angle).std() - 50.0) < 1.5 and abs(np.degrees(angle).mean()) < 1.0
@@ -118,7 +127,9 @@ def test_mutation_statistics():
     v /= np.linalg.norm(v, axis=-1, keepdims=True)
     out = np.asarray(ev.mutate(v, np.ones(13, bool), axis[0, 0], angle[0, 0]))
     np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0, atol=1e-6)
-    np.testing.assert_allclose(out[np.arange(13), axis[0, 0]], v[np.arange(13), axis[0, 0]], atol=1e-6)
+    np.testing.assert_allclose(
+        out[np.arange(13), axis[0, 0]], v[np.arange(13), axis[0, 0]], atol=1e-6
+    )
 
 
 def test_ground_height_distribution(parents):
@@ -126,14 +137,18 @@ def test_ground_height_distribution(parents):
     params = ev.EvolutionParams(ground_mean=0.02, ground_std=0.003)
     keys = jax.random.split(jax.random.key(2), 2000)
     normals = jax.vmap(lambda k: ev.pair_draws(k).ground)(keys).ravel()
-    lowest = np.asarray(jax.vmap(lambda n: ev.place_on_ground(poses[0], n, params)[:, 1].min())(normals))
+    lowest = np.asarray(
+        jax.vmap(lambda n: ev.place_on_ground(poses[0], n, params)[:, 1].min())(normals)
+    )
     assert abs(lowest.mean() - 0.02) < 2e-4 and abs(lowest.std() - 0.003) < 2e-4
 
 
 def test_keep_rule():
     score = np.array([13, 12, 12, 11, 13])
     parent = np.array([5, 12, 13, 12, 13])
-    np.testing.assert_array_equal(np.asarray(ev.keep_child(score, parent, 13)), [True, True, False, False, True])
+    np.testing.assert_array_equal(
+        np.asarray(ev.keep_child(score, parent, 13)), [True, True, False, False, True]
+    )
     np.testing.assert_array_equal(np.asarray(ev.keep_child(score, parent, 11)), [True] * 5)
 
 
@@ -143,7 +158,9 @@ def test_paper_run_on_real_clips(paper_run, real_poses, prior):
     pop = s.total_population
     assert pop[0] == len(poses) and pop[-1] == len(r.poses)
     np.testing.assert_array_equal(pop[1:], pop[:-1] + s.kept.sum(0))
-    np.testing.assert_array_equal(s.candidates.sum(0), 2 * np.floor(0.2 * pop[:-1] + 1e-9).astype(int))
+    np.testing.assert_array_equal(
+        s.candidates.sum(0), 2 * np.floor(0.2 * pop[:-1] + 1e-9).astype(int)
+    )
     assert 0.4 < s.overall_retention < 0.9
     assert np.all((s.growth > 1.1) & (s.growth < 1.4))
     np.testing.assert_array_equal(r.poses[: len(poses)], poses)
@@ -163,14 +180,18 @@ def test_same_seed_same_bits_different_seed_differs(paper_run, real_poses, prior
     np.testing.assert_array_equal(again.poses, paper_run.poses)
     np.testing.assert_array_equal(again.parent_index, paper_run.parent_index)
     other = ev.evolve(None, poses, ev.EvolutionParams(seed=112), prior)
-    assert len(other.poses) != len(paper_run.poses) or not np.array_equal(other.poses, paper_run.poses)
+    assert len(other.poses) != len(paper_run.poses) or not np.array_equal(
+        other.poses, paper_run.poses
+    )
 
 
 def test_bits_do_not_depend_on_chunk_or_capacity(real_poses, prior, cap):
     poses, _ = real_poses
     params = ev.EvolutionParams(generations=2)
     small = ev.evolve(None, poses[:40], params, prior)  # capacity 1024, one 256-pair chunk
-    large = ev.evolve(None, poses[:40], ev.EvolutionParams(generations=2, pair_chunk=1024), prior, capacity=cap)  # 832
+    large = ev.evolve(
+        None, poses[:40], ev.EvolutionParams(generations=2, pair_chunk=1024), prior, capacity=cap
+    )  # 832
     assert len(small.poses) > 40
     np.testing.assert_array_equal(small.poses, large.poses)
     np.testing.assert_array_equal(small.score, large.score)
@@ -180,7 +201,9 @@ def test_multi_chunk_run_equals_prefix_of_paper_run(paper_run, real_poses, prior
     poses, _ = real_poses
     # 64-pair chunks (2 loop steps per generation here), fixed capacity, G = 3: with Mer on the
     # population after 3 generations is a prefix of the paper run's final population.
-    short = ev.evolve(None, poses, ev.EvolutionParams(generations=3, pair_chunk=64), prior, capacity=cap)
+    short = ev.evolve(
+        None, poses, ev.EvolutionParams(generations=3, pair_chunk=64), prior, capacity=cap
+    )
     assert short.stats.candidates.sum(0)[-1] > 2 * 64
     np.testing.assert_array_equal(short.poses, paper_run.poses[: len(short.poses)])
     np.testing.assert_array_equal(short.parent_index, paper_run.parent_index[: len(short.poses)])
@@ -190,7 +213,14 @@ def test_groups_evolve_alone(real_poses, prior, cap):
     poses, _ = real_poses
     sel = np.r_[0:12, 120:140, 200:203]
     groups = np.array(["a"] * 12 + ["b"] * 20 + ["c"] * 3)
-    first = ev.evolve(jax.random.key(0), poses[sel], ev.EvolutionParams(generations=3), prior, groups=groups, capacity=cap)
+    first = ev.evolve(
+        jax.random.key(0),
+        poses[sel],
+        ev.EvolutionParams(generations=3),
+        prior,
+        groups=groups,
+        capacity=cap,
+    )
     assert list(first.group_ids) == ["a", "b", "c"]
     # Group c (3 poses, floor(0.2 * 3) = 0 pairs) does not grow; a and b grow from their own poses.
     assert (first.group == 2).sum() == 3 and first.stats.candidates[2].sum() == 0

@@ -13,7 +13,9 @@ from bmocap_jax.synthesis import interpolation as interp
 
 def test_pair_by_halves():
     np.testing.assert_array_equal(interp.pair_by_halves(4), [[0, 2], [1, 3]])
-    np.testing.assert_array_equal(interp.pair_by_halves(5), [[0, 3], [1, 4], [2, 0]])  # padded with pose 0
+    np.testing.assert_array_equal(
+        interp.pair_by_halves(5), [[0, 3], [1, 4], [2, 0]]
+    )  # padded with pose 0
     np.testing.assert_array_equal(interp.pair_by_halves(1), [[0, 0]])
     assert interp.pair_by_halves(0).shape == (0, 2)
     pairs = interp.pairs_for_groups(np.array([7, 3, 7, 3, 3, 7, 7]))
@@ -32,16 +34,24 @@ def test_endpoints_and_fixed_root(motion):
     start, end, m = motion
     assert m.shape == (16, interp.NUM_FRAMES, 22, 3)
     np.testing.assert_allclose(m[:, 0], start, atol=1e-5)
-    target = np.asarray(kin.set_bone_lengths(end, kin.bone_lengths(start), root_position=start[:, 0]))
+    target = np.asarray(
+        kin.set_bone_lengths(end, kin.bone_lengths(start), root_position=start[:, 0])
+    )
     np.testing.assert_allclose(m[:, -1], target, atol=1e-5)
-    np.testing.assert_allclose(m[:, :, 0], np.broadcast_to(start[:, None, 0], m[:, :, 0].shape), atol=1e-6)
+    np.testing.assert_allclose(
+        m[:, :, 0], np.broadcast_to(start[:, None, 0], m[:, :, 0].shape), atol=1e-6
+    )
     assert np.abs(m[:, 32] - m[:, 0]).max() > 0.05  # the middle frame is really in between
 
 
 def test_bone_lengths_constant(motion):
     start, _, m = motion
     lengths = np.asarray(kin.bone_lengths(m))
-    np.testing.assert_allclose(lengths, np.broadcast_to(np.asarray(kin.bone_lengths(start))[:, None], lengths.shape), atol=1e-5)
+    np.testing.assert_allclose(
+        lengths,
+        np.broadcast_to(np.asarray(kin.bone_lengths(start))[:, None], lengths.shape),
+        atol=1e-5,
+    )
 
 
 def test_rotations_are_unit_and_slerp_is_smooth(motion):
@@ -50,7 +60,9 @@ def test_rotations_are_unit_and_slerp_is_smooth(motion):
     q0, q1 = ik(start), ik(end)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(q0), axis=-1), 1.0, atol=1e-5)
     t = np.linspace(0, 1, interp.NUM_FRAMES, dtype=np.float32)
-    q = np.asarray(rot.slerp(q0[:, None], q1[:, None], np.broadcast_to(t[None, :, None], (16, t.size, 22))))
+    q = np.asarray(
+        rot.slerp(q0[:, None], q1[:, None], np.broadcast_to(t[None, :, None], (16, t.size, 22)))
+    )
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-5)
     # Equal angular steps along the arc: the angle between consecutive frames is constant.
     step = np.asarray(rot.rotation_angle(rot.qmul(rot.qinv(q[:, :-1]), q[:, 1:])))

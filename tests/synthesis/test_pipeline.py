@@ -8,15 +8,16 @@ import pytest
 
 from bmocap_jax.cli.main import main
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.data import pose_prior, synthetic, toy
+from bmocap_jax.data import toy
 from bmocap_jax.errors import DataError
 from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.skeleton import kinematics as kin
 from bmocap_jax.skeleton import topology as topo
+from bmocap_jax.stages import pose_prior, synth
 from bmocap_jax.synthesis import pipeline
 from bmocap_jax.synthesis.evolution import EvolutionParams
 
-SMALL = synthetic.SynthConfig(
+SMALL = synth.SynthConfig(
     synthesis=pipeline.SynthesisParams(multiplier=1.0, min_source_poses=6, max_source_poses=12),
     evolution=EvolutionParams(generations=2),
     shard_clips=3,
@@ -46,13 +47,17 @@ def test_scale_arithmetic():
 
 def test_synthesize_shapes_skeleton_and_still_root(source, prior):
     clips = [c.joints for c in layout.load_split(source, "all", joints=True).clips[:2]]
-    out = pipeline.synthesize(pipeline_key(), clips, SMALL.synthesis, SMALL.evolution, prior, None, np.array([0, 1]))
+    out = pipeline.synthesize(
+        pipeline_key(), clips, SMALL.synthesis, SMALL.evolution, prior, None, np.array([0, 1])
+    )
     feats, joints = out["features"], out["new_joints"]
     assert feats.shape[1:] == (64, 263) and joints.shape[1:] == (64, 22, 3)
     assert feats.shape[0] >= sum(out["wanted"]) - 2  # ceil of halves may round the count
     np.testing.assert_allclose(joints, codec.decode(feats), atol=1e-6)
     lengths = np.asarray(kin.bone_lengths(joints))[..., 1:]
-    np.testing.assert_allclose(lengths, np.broadcast_to(topo.TARGET_BONE_LENGTHS[1:], lengths.shape), atol=1e-5)
+    np.testing.assert_allclose(
+        lengths, np.broadcast_to(topo.TARGET_BONE_LENGTHS[1:], lengths.shape), atol=1e-5
+    )
     # without trajectory recovery the pelvis stays put (SLERP around the first pose's root)
     assert np.abs(joints[:, :, 0, [0, 2]]).max() < 1e-4
     assert (out["start_score"] >= 0).all() and (out["start_score"] <= 13).all()
@@ -74,27 +79,33 @@ def test_recovered_trajectory_is_applied_consistently(source, prior):
         out[..., 2] = 0.05  # metres per frame in the heading frame
         return out
 
-    out = pipeline.synthesize(pipeline_key(), clips, SMALL.synthesis, SMALL.evolution, prior, walk_forward, np.array([0]))
+    out = pipeline.synthesize(
+        pipeline_key(), clips, SMALL.synthesis, SMALL.evolution, prior, walk_forward, np.array([0])
+    )
     root = out["new_joints"][:, :, 0]
     step = np.linalg.norm(np.diff(root[:, :, [0, 2]], axis=1), axis=-1)
     np.testing.assert_allclose(step[:, 1:-1], 0.05, atol=2e-3)  # 1 m/s, as the model said
     # re-encoding made the local velocities agree with the new trajectory
-    vel = out["features"][:, 1:-1, codec.LAYOUT.local_velocity].reshape(root.shape[0], -1, 22, 3)[:, :, 0]
+    vel = out["features"][:, 1:-1, codec.LAYOUT.local_velocity].reshape(root.shape[0], -1, 22, 3)[
+        :, :, 0
+    ]
     np.testing.assert_allclose(np.linalg.norm(vel[..., [0, 2]], axis=-1), 0.05, atol=2e-3)
 
 
 def test_sharded_run_resumes_to_the_same_bytes(source, prior, tmp_path):
     straight = tmp_path / "straight"
-    summary = synthetic.synthesize_dataset(source, straight, SMALL, prior, progress=False)
+    summary = synth.synthesize_dataset(source, straight, SMALL, prior, progress=False)
     train = layout.read_split(source, "train")
-    assert summary["complete"] and summary["shards"] == -(-len(train) // 3) and summary["motions"] > 0
+    assert (
+        summary["complete"] and summary["shards"] == -(-len(train) // 3) and summary["motions"] > 0
+    )
     assert 0 < summary["retention"] <= 1 and len(summary["population_per_generation"]) == 3
     resumed = tmp_path / "resumed"
-    partial = synthetic.synthesize_dataset(source, resumed, SMALL, prior, progress=False, max_shards=1)
+    partial = synth.synthesize_dataset(source, resumed, SMALL, prior, progress=False, max_shards=1)
     assert not partial["complete"] and partial["complete_shards"] == 1
     # an interrupted shard (clips written, manifest missing) is recomputed whole
     layout.write_clip(resumed, "syn_00001_0000", features=np.zeros((64, 263), np.float32))
-    synthetic.synthesize_dataset(source, resumed, SMALL, prior, progress=False)
+    synth.synthesize_dataset(source, resumed, SMALL, prior, progress=False)
     for sub in ("new_joint_vecs", "new_joints"):
         a = sorted((straight / sub).iterdir())
         b = sorted((resumed / sub).iterdir())
@@ -103,7 +114,9 @@ def test_sharded_run_resumes_to_the_same_bytes(source, prior, tmp_path):
     prov = json.loads((straight / "provenance.json").read_text())
     assert prov["complete"] and prov["config"]["prior"] == prior.name
     with pytest.raises(DataError, match="other settings"):
-        synthetic.synthesize_dataset(source, straight, dataclasses.replace(SMALL, seed=5), prior, progress=False)
+        synth.synthesize_dataset(
+            source, straight, dataclasses.replace(SMALL, seed=5), prior, progress=False
+        )
     loaded = layout.load_split(straight, "all", joints=True)
     assert not loaded.problems and loaded.clips[0].features.shape == (64, 263)
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from bmocap_jax.data import pose_prior as prior_data
 from bmocap_jax.errors import DataError
 from bmocap_jax.skeleton import bones
+from bmocap_jax.stages import pose_prior as prior_data
 from bmocap_jax.synthesis import prior as pr
 from tests.synthesis import numpy_prior
 
@@ -95,7 +95,9 @@ def test_leading_axes_and_jit(prior, perturbed):
     batch = perturbed[:12].reshape(3, 4, 17, 3).astype(np.float32)
     flags = np.asarray(pr.check_akhter17(prior, batch))
     assert flags.shape == (3, 4, 16)
-    np.testing.assert_array_equal(flags.reshape(12, 16), np.asarray(pr.check_akhter17(prior, batch.reshape(12, 17, 3))))
+    np.testing.assert_array_equal(
+        flags.reshape(12, 16), np.asarray(pr.check_akhter17(prior, batch.reshape(12, 17, 3)))
+    )
 
 
 # --- HumanML3D adapter ---------------------------------------------------------------------
@@ -116,8 +118,10 @@ def test_humanml_spine3_head_and_collar_occupancy(prior, clip_joints):
     assert int((spine3.sum(1) == 13).sum()) == 158  # 93%: the facts' table
     assert spine3[:, 0].all()
     occ = np.asarray(pr.check_humanml22(prior, tennis, collar_rule="occupancy"))
-    np.testing.assert_array_equal(occ[:, [0, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12]],
-                                  np.asarray(pr.check_humanml22(prior, tennis))[:, [0, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12]])
+    np.testing.assert_array_equal(
+        occ[:, [0, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12]],
+        np.asarray(pr.check_humanml22(prior, tennis))[:, [0, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12]],
+    )
     assert occ[:, [1, 4]].mean() > 0.9
 
 
@@ -141,8 +145,12 @@ def test_humanml_score_invariant_to_yaw_and_translation(prior, clip_joints):
 def test_frame_spec_matches_prior_static_bones(prior):
     spec = prior.frame_spec
     assert spec.rest.shape == (13, 3)
-    np.testing.assert_allclose(np.asarray(spec.rest[3]), np.asarray(prior.static_bones[2]))  # B3 <- R-Uarm
-    np.testing.assert_allclose(np.asarray(spec.rest[12]), np.asarray(prior.static_bones[14]))  # B12 <- L-Lleg
+    np.testing.assert_allclose(
+        np.asarray(spec.rest[3]), np.asarray(prior.static_bones[2])
+    )  # B3 <- R-Uarm
+    np.testing.assert_allclose(
+        np.asarray(spec.rest[12]), np.asarray(prior.static_bones[14])
+    )  # B12 <- L-Lleg
     assert not np.asarray(spec.rest)[[0, 1, 2, 4, 5, 7, 10]].any()
 
 
@@ -179,7 +187,10 @@ def test_loaded_tables(prior):
 def test_fallback_prior_is_explicit_and_behaves(prior):
     fb = prior_data.resolve_prior("fallback")
     assert fb.name == pr.FALLBACK and fb.name != prior.name
-    for a, b in zip((fb.occupancy, fb.plane, fb.plane_axes, fb.bounds), (prior.occupancy, prior.plane, prior.plane_axes, prior.bounds)):
+    for a, b in zip(
+        (fb.occupancy, fb.plane, fb.plane_axes, fb.bounds),
+        (prior.occupancy, prior.plane, prior.plane_axes, prior.bounds),
+    ):
         assert a.shape == b.shape
     # A straight limb passes the bend limit, a limb folded by 170 degrees fails it.
     straight = np.array([[1.0, 0.0, 0.0]])

@@ -16,9 +16,9 @@ from bmocap_jax.data import humanml3d as layout
 from bmocap_jax.data import toy
 from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.features.normalization import Normalizer
+from bmocap_jax.infra.logging import read_jsonl
+from bmocap_jax.stages import trajectory as driver
 from bmocap_jax.synthesis import trajectory as traj
-from bmocap_jax.training import trajectory as driver
-from bmocap_jax.training.logging import read_jsonl
 
 TINY = [
     "model.width=32", "model.depth=1", "model.heads=2", "model.mlp_dim=64", "model.head_hidden=32",
@@ -45,16 +45,26 @@ def numpy_integration(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 @pytest.fixture(scope="module")
 def toy_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("toy_traj")
-    toy.write_toy_dataset(root, clips=28, seed=2, progress=False)  # test: walk, jumping jacks, lunge, turn
+    toy.write_toy_dataset(
+        root, clips=28, seed=2, progress=False
+    )  # test: walk, jumping jacks, lunge, turn
     return root
 
 
 # the short training run of `trained`; the resume test reuses it (and so its compiled step)
-TRAINED = TINY + ["run.steps=300", "optim.lr=3e-3", "run.log_every=50", "data.min_window=32", "data.max_window=128"]
+TRAINED = TINY + [
+    "run.steps=300",
+    "optim.lr=3e-3",
+    "run.log_every=50",
+    "data.min_window=32",
+    "data.max_window=128",
+]
 
 
 def _train_args(data, workdir, sets):
-    return ["trajectory", "train", "--data", str(data), "--workdir", str(workdir)] + [a for s in sets for a in ("--set", s)]
+    return ["trajectory", "train", "--data", str(data), "--workdir", str(workdir)] + [
+        a for s in sets for a in ("--set", s)
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -66,12 +76,19 @@ def trained(toy_root, tmp_path_factory):
 
 
 def _small_model(causal=False):
-    model = traj.TrajectoryTransformer(width=16, depth=2, heads=2, mlp_dim=32, head_hidden=8, dropout=0.0, causal=causal)
+    model = traj.TrajectoryTransformer(
+        width=16, depth=2, heads=2, mlp_dim=32, head_hidden=8, dropout=0.0, causal=causal
+    )
     params = model.init(jax.random.key(0), jnp.zeros((1, 8, traj.BODY_DIM)))["params"]
     # the head's last layer starts at zero; perturb it so outputs depend on the inputs
     params = jax.tree_util.tree_map_with_path(
-        lambda p, x: x + 0.1 * jax.random.normal(jax.random.key(1), x.shape) if "head_out" in jax.tree_util.keystr(p) else x,
-        params)
+        lambda p, x: (
+            x + 0.1 * jax.random.normal(jax.random.key(1), x.shape)
+            if "head_out" in jax.tree_util.keystr(p)
+            else x
+        ),
+        params,
+    )
     return model, params
 
 
@@ -83,12 +100,20 @@ def test_integrate_trajectory_matches_codec_and_released_joints(humanml3d_sample
         ref_heading, ref_pos = numpy_integration(feats)
         np.testing.assert_allclose(np.asarray(heading), ref_heading, atol=1e-5)
         np.testing.assert_allclose(np.asarray(pos), ref_pos, atol=1e-4)
-        np.testing.assert_allclose(np.asarray(pos), np.asarray(codec.decode(feats))[:, 0], atol=1e-6)
-        np.testing.assert_allclose(np.asarray(pos), joints[:, 0], atol=1e-4)  # released new_joints root
-        assert abs(feats[0, 0]) > 5 * np.abs(feats[1:5, 0]).max()  # the reference row-0 yaw jump is there
+        np.testing.assert_allclose(
+            np.asarray(pos), np.asarray(codec.decode(feats))[:, 0], atol=1e-6
+        )
+        np.testing.assert_allclose(
+            np.asarray(pos), joints[:, 0], atol=1e-4
+        )  # released new_joints root
+        assert (
+            abs(feats[0, 0]) > 5 * np.abs(feats[1:5, 0]).max()
+        )  # the reference row-0 yaw jump is there
     feats = layout.load_features(toy_root, "000000")  # a walk
     _, pos = traj.integrate_trajectory(jnp.asarray(feats))
-    np.testing.assert_allclose(np.asarray(pos), layout.load_joints(toy_root, "000000")[:, 0], atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(pos), layout.load_joints(toy_root, "000000")[:, 0], atol=1e-5
+    )
     assert np.linalg.norm(np.asarray(pos)[-1, [0, 2]]) > 1.0  # it actually travels
 
 
@@ -99,7 +124,9 @@ def test_assemble_and_relative_velocity_inputs():
     np.testing.assert_array_equal(out, f)
     rel = np.asarray(traj.relative_velocity_body(jnp.asarray(f[..., 4:])))
     vel = f[..., 193:259].reshape(2, 5, 22, 3)
-    np.testing.assert_allclose(rel[..., 189:255].reshape(2, 5, 22, 3), vel - vel[..., :1, :], atol=1e-6)
+    np.testing.assert_allclose(
+        rel[..., 189:255].reshape(2, 5, 22, 3), vel - vel[..., :1, :], atol=1e-6
+    )
     np.testing.assert_array_equal(rel[..., :189], f[..., 4:193])
     np.testing.assert_array_equal(rel[..., 255:], f[..., 259:])
     norm = Normalizer.create(rng.normal(size=263), rng.uniform(0.5, 2, size=263))
@@ -135,7 +162,9 @@ def test_padded_batch_equals_single_clips_and_causal_mask():
     out = np.asarray(traj.predict_root(params, padded, mask, model=model, normalizer=norm))
     assert out.shape == (2, 16, 4)
     for i, c in enumerate(clips):
-        alone = np.asarray(traj.predict_root(params, c[None], None, model=model, normalizer=norm))[0]
+        alone = np.asarray(traj.predict_root(params, c[None], None, model=model, normalizer=norm))[
+            0
+        ]
         np.testing.assert_allclose(out[i, : len(c)], alone, atol=1e-5)
         assert (out[i, len(c):] == 0).all()
     assert np.abs(out[0, :7]).max() > 1e-3
@@ -149,7 +178,13 @@ def test_padded_batch_equals_single_clips_and_causal_mask():
     np.testing.assert_allclose(a[:, :8], b[:, :8], atol=1e-6)
     assert np.abs(a[:, 8:] - b[:, 8:]).max() > 1e-4
     c = np.asarray(traj.predict_root(params, y, None, model=model, normalizer=norm))
-    assert np.abs(c[:, :8] - np.asarray(traj.predict_root(params, x, None, model=model, normalizer=norm))[:, :8]).max() > 1e-4
+    assert (
+        np.abs(
+            c[:, :8]
+            - np.asarray(traj.predict_root(params, x, None, model=model, normalizer=norm))[:, :8]
+        ).max()
+        > 1e-4
+    )
 
 
 def test_root_loss_by_hand():
@@ -172,7 +207,8 @@ def test_short_training_beats_zero_velocity_on_held_out_clips(trained, toy_root)
     result = driver.evaluate(tm, toy_root, "test")
     m, z = result["model"], result["zero_velocity"]
     assert result["clips"] == 4 and result["mean_true_path_m"] > 0.5
-    # measured: planar 0.30 vs 0.50 m, final 0.73 vs 1.30 m, heading 2.4 vs 22 deg, height 0.011 vs 0.081 m
+    # measured: planar 0.30 vs 0.50 m, final 0.73 vs 1.30 m, heading 2.4 vs 22 deg,
+    # height 0.011 vs 0.081 m
     assert m["planar_error_m"] < 0.75 * z["planar_error_m"]
     assert m["final_planar_error_m"] < 0.75 * z["final_planar_error_m"]
     assert m["heading_error_deg"] < 0.5 * z["heading_error_deg"]
@@ -190,7 +226,9 @@ def test_short_training_beats_zero_velocity_on_held_out_clips(trained, toy_root)
     assert abs(pinned["model"]["planar_error_m"] - moving["model"]["planar_error_m"]) < 0.01
     assert pinned["zero_velocity"] == moving["zero_velocity"]
     # keeping the encoded yaw rate (the heading is translation-invariant) leaves no heading error
-    kept = driver.evaluate(tm, toy_root, clips=clips, pin_root="xz", replace=("root_linear_velocity", "root_height"))
+    kept = driver.evaluate(
+        tm, toy_root, clips=clips, pin_root="xz", replace=("root_linear_velocity", "root_height")
+    )
     assert kept["model"]["heading_error_deg"] < 0.1 < moving["model"]["heading_error_deg"]
 
 
@@ -205,9 +243,14 @@ def test_resume_is_bit_identical(toy_root, tmp_path):
     chex.assert_trees_all_equal(a.params, b.params)
     chex.assert_trees_all_equal(a.normalizer, b.normalizer)
     assert straight["last"]["loss"] == resumed["last"]["loss"]
-    assert [r["step"] for r in read_jsonl(tmp_path / "split" / driver.LOG)] == [2, 4]  # log_every 50 or the last
+    assert [r["step"] for r in read_jsonl(tmp_path / "split" / driver.LOG)] == [
+        2,
+        4,
+    ]  # log_every 50 or the last
     # one compiled train step served every step of these runs (windows of varying length)
-    step_fn = driver._jitted_step(json.dumps(driver._step_key(cfg), sort_keys=True), jax.device_count())
+    step_fn = driver._jitted_step(
+        cfg.model, cfg.loss, cfg.optim, cfg.run.steps, cfg.run.seed, jax.device_count()
+    )
     assert step_fn._cache_size() == 1
     run = json.loads((tmp_path / "split" / "run.json").read_text())
     assert run["seed"] == cfg.run.seed and run["config"]["data"] == str(toy_root)
@@ -223,43 +266,68 @@ def test_recover_trajectory_layout_and_no_recompile(trained, toy_root):
     full = np.stack([f[:n] for f in feats])
     mask = np.ones(full.shape[:2], bool)
     mask[2, n - 10:] = False
-    out = driver.recover_trajectory(workdir, full, mask)  # by path (cached load)
+    out = traj.recover_trajectory(tm, full, mask)
     assert out.shape == full.shape and out.dtype == np.float32
     np.testing.assert_array_equal(out[..., 4:], full[..., 4:])  # body untouched
     assert (out[2, n - 10:, :4] == 0).all()
     alone = tm.predict_root(full[1:2, :, 4:])
     np.testing.assert_allclose(out[1, :, :4], alone[0], atol=1e-5)
     assert np.abs(out[0, :, :4] - full[0, :, :4]).max() > 0  # root replaced
-    from_body = driver.recover_trajectory(tm, full[..., 4:], mask)
+    from_body = traj.recover_trajectory(tm, full[..., 4:], mask)
     np.testing.assert_allclose(from_body, out, atol=1e-6)
-    keep_yaw = driver.recover_trajectory(tm, full, mask, replace=("root_linear_velocity", "root_height"))
+    keep_yaw = traj.recover_trajectory(
+        tm, full, mask, replace=("root_linear_velocity", "root_height")
+    )
     np.testing.assert_array_equal(keep_yaw[:2, :, 0], full[:2, :, 0])
     np.testing.assert_allclose(keep_yaw[..., 1:4], out[..., 1:4], atol=1e-6)
     with pytest.raises(Exception, match="full"):
-        driver.recover_trajectory(tm, full[..., 4:], replace=("root_height",))
+        traj.recover_trajectory(tm, full[..., 4:], replace=("root_height",))
     # lengths in one bucket and batch sizes in one power of two share one compiled program
-    driver.recover_trajectory(tm, full[:, :40])
+    traj.recover_trajectory(tm, full[:, :40])
     size = traj.predict_root._cache_size()
-    driver.recover_trajectory(tm, full[:, :50])
-    driver.recover_trajectory(tm, full[1:, :61])
-    driver.recover_trajectory(tm, full[:, :33])
+    traj.recover_trajectory(tm, full[:, :50])
+    traj.recover_trajectory(tm, full[1:, :61])
+    traj.recover_trajectory(tm, full[:, :33])
     assert traj.predict_root._cache_size() == size + 1  # only B=2 (power of two) is new
 
 
 def test_cli_eval_and_recover(trained, toy_root, tmp_path, capsys):
     work, _ = trained
-    assert cli_main(_train_args(toy_root, work, TRAINED)) == 2  # a second run without --resume is refused
-    assert cli_main(_train_args(toy_root, tmp_path / "new", TRAINED) + ["--resume"]) == 2  # nothing to resume
+    assert (
+        cli_main(_train_args(toy_root, work, TRAINED)) == 2
+    )  # a second run without --resume is refused
+    assert (
+        cli_main(_train_args(toy_root, tmp_path / "new", TRAINED) + ["--resume"]) == 2
+    )  # nothing to resume
     out = tmp_path / "eval.json"
-    assert cli_main(["trajectory", "eval", "--workdir", str(work), "--split", "test", "--out", str(out)]) == 0
+    assert (
+        cli_main(
+            ["trajectory", "eval", "--workdir", str(work), "--split", "test", "--out", str(out)]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "| model |" in text and "zero-velocity (training-mean height)" in text
     result = json.loads(out.read_text())
-    assert result["clips"] == 4 and result["data"] == str(toy_root)  # --data defaults to the training data
+    assert result["clips"] == 4 and result["data"] == str(
+        toy_root
+    )  # --data defaults to the training data
     assert result["model"]["planar_error_m"] < result["zero_velocity"]["planar_error_m"]
     feats = layout.load_features(toy_root, "000003")
     np.save(tmp_path / "body.npy", feats[:, 4:])
-    assert cli_main(["trajectory", "recover", "--workdir", str(work), str(tmp_path / "body.npy"), str(tmp_path / "o.npy")]) == 0
+    assert (
+        cli_main(
+            [
+                "trajectory",
+                "recover",
+                "--workdir",
+                str(work),
+                str(tmp_path / "body.npy"),
+                str(tmp_path / "o.npy"),
+            ]
+        )
+        == 0
+    )
     rec = np.load(tmp_path / "o.npy")
     assert rec.shape == feats.shape
     np.testing.assert_array_equal(rec[:, 4:], feats[:, 4:])

@@ -12,11 +12,21 @@ import jax
 import numpy as np
 
 from bmocap_jax.configs import tokenizer as tc
-from bmocap_jax.training import tokenizer as driver
+from bmocap_jax.stages import tokenizer as driver
 
-TINY = ["model.width=16", "model.code_dim=8", "model.num_codes=32", "model.depth=1", "data.batch_size=8",
-        "data.window=32", "run.log_every=1", "run.checkpoint_every=100", "optim.warmup_steps=2", "run.steps=6",
-        "data.ratio=1:0"]
+TINY = [
+    "model.width=16",
+    "model.code_dim=8",
+    "model.num_codes=32",
+    "model.depth=1",
+    "data.batch_size=8",
+    "data.window=32",
+    "run.log_every=1",
+    "run.checkpoint_every=100",
+    "optim.warmup_steps=2",
+    "run.steps=6",
+    "data.ratio=1:0",
+]
 
 
 def main() -> None:
@@ -29,8 +39,11 @@ def main() -> None:
         res = driver.train(cfg, work / f"dev{n}", data, progress=False)
         out[f"loss_{n}"] = res["last"]["loss"]
         params[n] = driver.load_tokenizer(work / f"dev{n}").variables
-    diffs = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max()),
-                         params[1], params[4])
+    diffs = jax.tree.map(
+        lambda a, b: float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max()),
+        params[1],
+        params[4],
+    )
     out["max_param_diff"] = max(jax.tree.leaves(diffs))
     print(json.dumps(out))
 

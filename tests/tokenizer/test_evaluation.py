@@ -8,7 +8,7 @@ import pytest
 from bmocap_jax.cli.main import main
 from bmocap_jax.data import humanml3d as layout
 from bmocap_jax.data import toy
-from bmocap_jax.training import tokenizer as driver
+from bmocap_jax.stages import tokenizer as driver
 
 
 class ShiftedRoot:
@@ -20,7 +20,7 @@ class ShiftedRoot:
     def __init__(self, delta):
         self.delta = delta
 
-    def reconstruct(self, features, mask):
+    def reconstruct_raw(self, features, mask):
         out = np.array(features, copy=True)
         out[..., 3] += self.delta
         codes = np.tile(np.arange(features.shape[1] // 4) % 4, (features.shape[0], 1))
@@ -50,29 +50,154 @@ def test_mpjpe_utilization_and_groups_by_hand(toy_root):
 
 def test_cli_train_eval_encode_decode_tokenize(toy_root, tmp_path, capsys):
     work = tmp_path / "tok"
-    tiny = ["--set", "model.width=16", "--set", "model.code_dim=8", "--set", "model.num_codes=32", "--set", "model.depth=1",
-            "--set", "data.batch_size=4", "--set", "run.log_every=2", "--set", "run.checkpoint_every=4"]
-    assert main(["tokenizer", "train", "--data", str(toy_root), "--workdir", str(work), "--steps", "4", *tiny]) == 0
+    tiny = [
+        "--set",
+        "model.width=16",
+        "--set",
+        "model.code_dim=8",
+        "--set",
+        "model.num_codes=32",
+        "--set",
+        "model.depth=1",
+        "--set",
+        "data.batch_size=4",
+        "--set",
+        "run.log_every=2",
+        "--set",
+        "run.checkpoint_every=4",
+    ]
+    assert (
+        main(
+            [
+                "tokenizer",
+                "train",
+                "--data",
+                str(toy_root),
+                "--workdir",
+                str(work),
+                "--steps",
+                "4",
+                *tiny,
+            ]
+        )
+        == 0
+    )
     assert "trained to step 4" in capsys.readouterr().out
-    assert main(["tokenizer", "train", "--data", str(toy_root), "--workdir", str(work), "--steps", "6", *tiny]) == 2
+    assert (
+        main(
+            [
+                "tokenizer",
+                "train",
+                "--data",
+                str(toy_root),
+                "--workdir",
+                str(work),
+                "--steps",
+                "6",
+                *tiny,
+            ]
+        )
+        == 2
+    )
     assert "--resume" in capsys.readouterr().err
-    assert main(["tokenizer", "train", "--data", str(toy_root), "--workdir", str(work), "--steps", "6", "--resume", *tiny]) == 0
+    assert (
+        main(
+            [
+                "tokenizer",
+                "train",
+                "--data",
+                str(toy_root),
+                "--workdir",
+                str(work),
+                "--steps",
+                "6",
+                "--resume",
+                *tiny,
+            ]
+        )
+        == 0
+    )
     out_json = tmp_path / "eval.json"
-    assert main(["tokenizer", "eval", "--workdir", str(work), "--data", str(toy_root), "--split", "test", "--out", str(out_json)]) == 0
+    assert (
+        main(
+            [
+                "tokenizer",
+                "eval",
+                "--workdir",
+                str(work),
+                "--data",
+                str(toy_root),
+                "--split",
+                "test",
+                "--out",
+                str(out_json),
+            ]
+        )
+        == 0
+    )
     result = json.loads(out_json.read_text())
     assert set(result) >= {"mpjpe_mm", "mpjpe_mm_by_group", "utilization", "perplexity", "clips"}
     assert result["mpjpe_mm"] > 0 and 0 < result["utilization"] <= 1
     feats = layout.load_features(toy_root, "000000")
     np.save(tmp_path / "f.npy", feats)
-    assert main(["tokenizer", "encode", "--workdir", str(work), str(tmp_path / "f.npy"), str(tmp_path / "c.npy")]) == 0
+    assert (
+        main(
+            [
+                "tokenizer",
+                "encode",
+                "--workdir",
+                str(work),
+                str(tmp_path / "f.npy"),
+                str(tmp_path / "c.npy"),
+            ]
+        )
+        == 0
+    )
     codes = np.load(tmp_path / "c.npy")
     assert codes.shape == (feats.shape[0] // 4,) and codes.dtype == np.int32
-    assert main(["tokenizer", "decode", "--workdir", str(work), str(tmp_path / "c.npy"), str(tmp_path / "r.npy")]) == 0
+    assert (
+        main(
+            [
+                "tokenizer",
+                "decode",
+                "--workdir",
+                str(work),
+                str(tmp_path / "c.npy"),
+                str(tmp_path / "r.npy"),
+            ]
+        )
+        == 0
+    )
     assert np.load(tmp_path / "r.npy").shape == (4 * codes.shape[0], 263)
     np.save(tmp_path / "bad.npy", np.array([0, 99], np.int32))
-    assert main(["tokenizer", "decode", "--workdir", str(work), str(tmp_path / "bad.npy"), str(tmp_path / "x.npy")]) == 2
+    assert (
+        main(
+            [
+                "tokenizer",
+                "decode",
+                "--workdir",
+                str(work),
+                str(tmp_path / "bad.npy"),
+                str(tmp_path / "x.npy"),
+            ]
+        )
+        == 2
+    )
     assert "[0, 32)" in capsys.readouterr().err
-    assert main(["tokenize", "--workdir", str(work), "--data", str(toy_root), "--out", str(tmp_path / "tokens")]) == 0
+    assert (
+        main(
+            [
+                "tokenize",
+                "--workdir",
+                str(work),
+                "--data",
+                str(toy_root),
+                "--out",
+                str(tmp_path / "tokens"),
+            ]
+        )
+        == 0
+    )
     written = sorted(p.stem for p in (tmp_path / "tokens").glob("*.npy"))
     assert written == layout.read_split(toy_root, "all")
     np.testing.assert_array_equal(np.load(tmp_path / "tokens" / "000000.npy"), codes)
@@ -80,15 +205,29 @@ def test_cli_train_eval_encode_decode_tokenize(toy_root, tmp_path, capsys):
 
 def test_reconstruction_fid_is_zero_for_perfect_reconstruction(tmp_path):
     from bmocap_jax.configs.evaluator import EvaluatorModelConfig, EvaluatorTrainConfig
-    from bmocap_jax.training.evaluator import train_evaluator
+    from bmocap_jax.stages.evaluator import train_evaluator
 
     data = tmp_path / "toy"
     toy.write_toy_dataset(data, clips=40, seed=2, holdout=(), progress=False)
     cfg = EvaluatorTrainConfig(
-        model=EvaluatorModelConfig(dim_word=8, dim_movement_enc_hidden=16, dim_movement_latent=16, dim_text_hidden=16,
-                                   dim_motion_hidden=16, dim_coemb_hidden=16),
-        text="vocab", split="all", val_split="all", movement_steps=2, movement_batch_size=8, steps=2,
-        log_every=1, eval_every=2, save_every=2, eval_batches=1,
+        model=EvaluatorModelConfig(
+            dim_word=8,
+            dim_movement_enc_hidden=16,
+            dim_movement_latent=16,
+            dim_text_hidden=16,
+            dim_motion_hidden=16,
+            dim_coemb_hidden=16,
+        ),
+        text="vocab",
+        split="all",
+        val_split="all",
+        movement_steps=2,
+        movement_batch_size=8,
+        steps=2,
+        log_every=1,
+        eval_every=2,
+        save_every=2,
+        eval_batches=1,
     )
     train_evaluator(data, tmp_path / "ev", cfg, seed=0, progress=False)
     perfect = driver.reconstruction_fid(ShiftedRoot(0.0), tmp_path / "ev", data, "all", repeats=2)

@@ -5,14 +5,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from bmocap_jax.configs import tokenizer as tc
+from bmocap_jax.infra.state import count_params
 from bmocap_jax.tokenizer import steps
 from bmocap_jax.tokenizer.model import VQVAE
-from bmocap_jax.training.state import count_params
 
 
 def test_paper_config_matches_t2mgpt_parameter_count_and_names():
     model = steps.build_model(tc.PAPER.model, tc.PAPER.quantizer)
-    shapes = jax.eval_shape(lambda: model.init({"params": jax.random.key(0)}, jnp.zeros((1, 64, 263))))
+    shapes = jax.eval_shape(
+        lambda: model.init({"params": jax.random.key(0)}, jnp.zeros((1, 64, 263)))
+    )
     assert count_params(shapes["params"]) == 19_436_807  # T2M-GPT's HumanVQVAE, K = 2048
     assert shapes["codebook"]["quantizer"]["codewords"].shape == (2048, 512)
     enc = shapes["params"]["encoder"]
@@ -21,7 +23,15 @@ def test_paper_config_matches_t2mgpt_parameter_count_and_names():
     assert enc["model_0"]["kernel"].shape == (3, 263, 512)
     assert enc["model_2_1"]["model_0"]["conv2"]["kernel"].shape == (1, 512, 512)
     dec = shapes["params"]["decoder"]
-    assert set(dec) == {"model_0", "model_2_0", "model_2_2", "model_3_0", "model_3_2", "model_4", "model_6"}
+    assert set(dec) == {
+        "model_0",
+        "model_2_0",
+        "model_2_2",
+        "model_3_0",
+        "model_3_2",
+        "model_4",
+        "model_6",
+    }
     assert dec["model_6"]["kernel"].shape == (3, 512, 263)
 
 
@@ -54,8 +64,13 @@ def test_masked_padded_batch_equals_clips_alone():
     clips = [rng.normal(size=(t, 263)).astype(np.float32) for t in (40, 64, 28)]
     variables = model.init({"params": jax.random.key(0)}, jnp.zeros((1, 64, 263)))
     # initialise the codebook with a training call so that codes are meaningful
-    (_, _), upd = model.apply(variables, jnp.asarray(clips[1][None]), train=True, rngs={"quantizer": jax.random.key(1)},
-                              mutable=["codebook"])
+    (_, _), upd = model.apply(
+        variables,
+        jnp.asarray(clips[1][None]),
+        train=True,
+        rngs={"quantizer": jax.random.key(1)},
+        mutable=["codebook"],
+    )
     variables = {**variables, **upd}
     apply = jax.jit(model.apply, static_argnames=("method",))  # one program per shape, not op by op
     padded = np.zeros((3, 80, 263), np.float32)
@@ -78,5 +93,7 @@ def test_activation_options_are_exact_forms():
     from bmocap_jax.tokenizer.encdec import ACTIVATIONS
 
     x = jnp.linspace(-3, 3, 13)
-    np.testing.assert_allclose(ACTIVATIONS["gelu"](x), 0.5 * x * (1 + jax.scipy.special.erf(x / np.sqrt(2))), atol=1e-6)
+    np.testing.assert_allclose(
+        ACTIVATIONS["gelu"](x), 0.5 * x * (1 + jax.scipy.special.erf(x / np.sqrt(2))), atol=1e-6
+    )
     np.testing.assert_allclose(ACTIVATIONS["silu"](x), x / (1 + np.exp(-x)), atol=1e-6)

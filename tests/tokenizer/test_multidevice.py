@@ -17,10 +17,22 @@ REPO = Path(__file__).resolve().parents[2]
 def test_four_devices_match_one(tmp_path):
     data = tmp_path / "toy"
     toy.write_toy_dataset(data, clips=14, seed=0, progress=False)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "PYTHONPATH": str(REPO)}
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+        "PYTHONPATH": str(REPO),
+    }
     proc = subprocess.run(
-        [sys.executable, str(Path(__file__).with_name("multidevice_train.py")), str(data), str(tmp_path / "runs")],
-        capture_output=True, text=True, timeout=420, env=env,
+        [
+            sys.executable,
+            str(Path(__file__).with_name("multidevice_train.py")),
+            str(data),
+            str(tmp_path / "runs"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=420,
+        env=env,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])

@@ -5,12 +5,24 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bmocap_jax.tokenizer.quantizer import EMAQuantizer, candidate_rows, nearest_code, perplexity_from_counts
+from bmocap_jax.tokenizer.quantizer import (
+    EMAQuantizer,
+    candidate_rows,
+    nearest_code,
+    perplexity_from_counts,
+)
 
 
 def run(q, variables, z, train=True, step=0, mask=None, key=0):
-    return q.apply(variables, z, mask, train=train, step=jnp.int32(step), rngs={"quantizer": jax.random.key(key)},
-                   mutable=["codebook"])
+    return q.apply(
+        variables,
+        z,
+        mask,
+        train=train,
+        step=jnp.int32(step),
+        rngs={"quantizer": jax.random.key(key)},
+        mutable=["codebook"],
+    )
 
 
 def book(variables):
@@ -59,7 +71,11 @@ def test_small_batch_initialisation_tiles_with_noise():
     exact = np.asarray(candidate_rows(jnp.tile(x, (3, 1)), jnp.ones(9), 7, jax.random.key(1)))
     np.testing.assert_array_equal(exact, np.asarray(jnp.tile(x, (3, 1)))[:7])  # N >= K: no noise
     # padded rows are skipped: candidates come from valid rows only
-    padded = np.asarray(candidate_rows(jnp.concatenate([x, 100 + x]), jnp.array([1, 1, 1, 0, 0, 0.0]), 3, jax.random.key(0)))
+    padded = np.asarray(
+        candidate_rows(
+            jnp.concatenate([x, 100 + x]), jnp.array([1, 1, 1, 0, 0, 0.0]), 3, jax.random.key(0)
+        )
+    )
     assert np.abs(padded).max() < 10
 
 
@@ -76,7 +92,9 @@ def test_restored_codebook_is_never_reinitialised():
     (out, aux), updates = run(q, {"codebook": preset}, z)
     b = book(updates)
     np.testing.assert_allclose(b["ema_count"], [0.5 * 2 + 0.5 * 8, 0.5, 0.5, 0.5])
-    np.testing.assert_allclose(b["ema_sum"][0], 0.5 * np.array([2.0, 2.0]) + 0.5 * np.array([8.0, 8.0]))
+    np.testing.assert_allclose(
+        b["ema_sum"][0], 0.5 * np.array([2.0, 2.0]) + 0.5 * np.array([8.0, 8.0])
+    )
     assert int(aux["dead_codes_reset"]) == 3  # counts 0.5 < 1
     np.testing.assert_array_equal(aux["codes"], 0)
 
@@ -85,8 +103,12 @@ def test_dead_code_reset_rule_threshold_and_period():
     """Codes below the threshold take candidate rows (row k for code k); stats are kept."""
     q = EMAQuantizer(num_codes=3, code_dim=1, mu=0.5, reset_threshold=1.0, reset_every=2)
     z = jnp.array([[[10.0], [11.0], [12.0]]])
-    preset = {"codewords": jnp.array([[10.0], [50.0], [60.0]]), "ema_sum": jnp.array([[20.0], [50.0], [60.0]]),
-              "ema_count": jnp.array([2.0, 1.0, 1.0]), "initialized": jnp.array(True)}
+    preset = {
+        "codewords": jnp.array([[10.0], [50.0], [60.0]]),
+        "ema_sum": jnp.array([[20.0], [50.0], [60.0]]),
+        "ema_count": jnp.array([2.0, 1.0, 1.0]),
+        "initialized": jnp.array(True),
+    }
     _, upd_odd = run(q, {"codebook": preset}, z, step=1)  # not a reset step
     np.testing.assert_allclose(book(upd_odd)["codewords"][1:], [[50.0], [60.0]])
     _, upd = run(q, {"codebook": preset}, z, step=2)
@@ -95,7 +117,9 @@ def test_dead_code_reset_rule_threshold_and_period():
     np.testing.assert_allclose(b["ema_count"], [2.5, 0.5, 0.5])
     np.testing.assert_allclose(b["codewords"][0], (0.5 * 20 + 0.5 * 33) / 2.5, rtol=1e-6)
     np.testing.assert_allclose(b["codewords"][1:], [[11.0], [12.0]])  # rows 1 and 2 of the batch
-    np.testing.assert_allclose(b["ema_sum"][1:], [[25.0], [30.0]])  # T2M-GPT keeps the decayed stats
+    np.testing.assert_allclose(
+        b["ema_sum"][1:], [[25.0], [30.0]]
+    )  # T2M-GPT keeps the decayed stats
 
 
 def test_float32_edge_single_hit_counts_as_alive():
@@ -109,8 +133,12 @@ def test_float32_edge_single_hit_counts_as_alive():
 
 def test_straight_through_forward_is_code_gradient_is_identity():
     q = EMAQuantizer(num_codes=3, code_dim=2)
-    preset = {"codewords": jnp.array([[0.0, 0.0], [1.0, 1.0], [-1.0, 2.0]]), "ema_sum": jnp.zeros((3, 2)),
-              "ema_count": jnp.ones(3), "initialized": jnp.array(True)}
+    preset = {
+        "codewords": jnp.array([[0.0, 0.0], [1.0, 1.0], [-1.0, 2.0]]),
+        "ema_sum": jnp.zeros((3, 2)),
+        "ema_count": jnp.ones(3),
+        "initialized": jnp.array(True),
+    }
     z = jnp.array([[[0.9, 1.2], [-0.8, 1.5], [0.1, -0.1]]])
     out, aux = q.apply({"codebook": preset}, z, train=False)
     np.testing.assert_allclose(out[0], [[1.0, 1.0], [-1.0, 2.0], [0.0, 0.0]])
@@ -118,7 +146,9 @@ def test_straight_through_forward_is_code_gradient_is_identity():
     grad = jax.grad(lambda zz: jnp.sum(q.apply({"codebook": preset}, zz, train=False)[0] * w))(z)
     np.testing.assert_allclose(grad, w)
     commit = float(aux["commit_loss"])
-    np.testing.assert_allclose(commit, np.mean((np.asarray(z[0]) - np.asarray(out[0])) ** 2), rtol=1e-6)
+    np.testing.assert_allclose(
+        commit, np.mean((np.asarray(z[0]) - np.asarray(out[0])) ** 2), rtol=1e-6
+    )
 
 
 def test_eval_mode_leaves_codebook_unchanged_and_masks_exclude_padding():
@@ -127,7 +157,9 @@ def test_eval_mode_leaves_codebook_unchanged_and_masks_exclude_padding():
               "initialized": jnp.array(True)}
     z = jnp.array([[[1.0, 0.0], [0.0, 1.0], [1.0, 0.0], [50.0, 50.0]]])
     out, state = q.apply({"codebook": preset}, z, train=False, mutable=["codebook"])
-    assert all(np.array_equal(np.asarray(state["codebook"][k]), np.asarray(v)) for k, v in preset.items())
+    assert all(
+        np.array_equal(np.asarray(state["codebook"][k]), np.asarray(v)) for k, v in preset.items()
+    )
     _, upd = run(q, {"codebook": preset}, z, mask=jnp.array([[1, 1, 1, 0]], bool))
     np.testing.assert_allclose(book(upd)["ema_count"], [0.5 + 1.0, 0.5 + 0.5, 0.5, 0.5])
 

@@ -6,9 +6,9 @@ import pytest
 
 from bmocap_jax.cli.main import main
 from bmocap_jax.data import toy
-from bmocap_jax.training import sweep
+from bmocap_jax.stages import sweep
 
-EXPERIMENT = '''
+EXPERIMENT = """
 from bmocap_jax.configs import tokenizer as tc
 
 def get_config():
@@ -17,7 +17,7 @@ def get_config():
 
 def sweep():
     return [{"model.num_codes": 16}, {"model.num_codes": 32}]
-'''
+"""  # noqa: E501 -- experiment file text written verbatim; keep the string unchanged
 
 
 @pytest.fixture(scope="module")
@@ -31,15 +31,32 @@ def test_sweep_runs_members_and_reproduces(toy_root, tmp_path, capsys):
     exp = tmp_path / "exp.py"
     exp.write_text(EXPERIMENT)
     work = tmp_path / "sweep"
-    assert main(["sweep", str(exp), "--data", str(toy_root), "--workdir", str(work), "--eval-split", "test",
-                 "--eval-split", "ood"]) == 0
+    assert (
+        main(
+            [
+                "sweep",
+                str(exp),
+                "--data",
+                str(toy_root),
+                "--workdir",
+                str(work),
+                "--eval-split",
+                "test",
+                "--eval-split",
+                "ood",
+            ]
+        )
+        == 0
+    )
     rows = json.loads((work / "results.json").read_text())
     assert [r["model.num_codes"] for r in rows] == [16, 32]
     assert all(r["mpjpe_mm[test]"] > 0 and r["mpjpe_mm[ood]"] > 0 for r in rows)
     assert (work / "results.md").read_text().count("\n") == 4
     names = {sweep.member_name({"model.num_codes": 16}), sweep.member_name({"model.num_codes": 32})}
     assert {p.name for p in work.iterdir() if p.is_dir()} == names
-    member = json.loads((work / sweep.member_name({"model.num_codes": 16}) / "member.json").read_text())
+    member = json.loads(
+        (work / sweep.member_name({"model.num_codes": 16}) / "member.json").read_text()
+    )
     assert member["seed"] == 123 and member["overrides"] == {"model.num_codes": 16}
     # running again reproduces the same numbers (finished members are restored, not retrained)
     again = sweep.run_sweep(exp, work, toy_root, None, eval_splits=["test", "ood"], progress=False)

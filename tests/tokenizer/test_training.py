@@ -10,13 +10,20 @@ import pytest
 
 from bmocap_jax.configs import tokenizer as tc
 from bmocap_jax.data import toy
+from bmocap_jax.infra.logging import read_jsonl
+from bmocap_jax.stages import tokenizer as driver
 from bmocap_jax.tokenizer import losses, steps
-from bmocap_jax.training import tokenizer as driver
-from bmocap_jax.training.logging import read_jsonl
 
 TINY = [
-    "model.width=16", "model.code_dim=8", "model.num_codes=32", "model.depth=1",
-    "data.batch_size=4", "data.window=32", "run.log_every=1", "run.checkpoint_every=3", "optim.warmup_steps=2",
+    "model.width=16",
+    "model.code_dim=8",
+    "model.num_codes=32",
+    "model.depth=1",
+    "data.batch_size=4",
+    "data.window=32",
+    "run.log_every=1",
+    "run.checkpoint_every=3",
+    "optim.warmup_steps=2",
 ]
 
 
@@ -45,12 +52,18 @@ def test_smooth_l1_and_loss_parts_by_hand():
     rec1 = 1.5 / 263  # window 1: one dim off by 2 -> 1.5
     np.testing.assert_allclose(parts["recon_per_window"], [rec0, rec1], rtol=1e-6)
     np.testing.assert_allclose(parts["recon_loss"], (rec0 + 3 * rec1) / 4, rtol=1e-6)
-    np.testing.assert_allclose(parts["position_loss"], 0.125 / 4, rtol=1e-6)  # only window 0 has ric error
-    np.testing.assert_allclose(total, parts["recon_loss"] + 0.5 * parts["position_loss"] + 0.02 * 0.3, rtol=1e-6)
+    np.testing.assert_allclose(
+        parts["position_loss"], 0.125 / 4, rtol=1e-6
+    )  # only window 0 has ric error
+    np.testing.assert_allclose(
+        total, parts["recon_loss"] + 0.5 * parts["position_loss"] + 0.02 * 0.3, rtol=1e-6
+    )
 
 
 def test_learning_rate_schedule_warmup_and_milestones():
-    sched = steps.learning_rate_schedule(tc.OptimConfig(lr=2e-4, warmup_steps=1000, milestones=(5000,), gamma=0.05))
+    sched = steps.learning_rate_schedule(
+        tc.OptimConfig(lr=2e-4, warmup_steps=1000, milestones=(5000,), gamma=0.05)
+    )
     np.testing.assert_allclose(sched(0), 2e-4 / 1000, rtol=1e-6)
     np.testing.assert_allclose(sched(999), 2e-4, rtol=1e-6)
     np.testing.assert_allclose(sched(4999), 2e-4, rtol=1e-6)
@@ -71,7 +84,10 @@ def test_train_step_compiles_once_and_codebook_outside_optimizer():
     fn = jax.jit(step)
     rng = np.random.default_rng(0)
     for _ in range(3):
-        batch = {"features": jnp.asarray(rng.normal(size=(4, 32, 263)), jnp.float32), "source": jnp.array([0, 1, 0, 1])}
+        batch = {
+            "features": jnp.asarray(rng.normal(size=(4, 32, 263)), jnp.float32),
+            "source": jnp.array([0, 1, 0, 1]),
+        }
         state, metrics = fn(state, batch)
     assert int(state.step) == 3
     assert bool(state.collections["codebook"]["quantizer"]["initialized"])
@@ -115,7 +131,9 @@ def test_init_from_keeps_the_codebook(toy_root, tmp_path):
     after = driver.load_tokenizer(tmp_path / "b").variables["codebook"]["quantizer"]
     # with mu = 1 the EMA statistics cannot move, so any change would be a re-initialisation
     np.testing.assert_array_equal(after["ema_sum"], before["ema_sum"])
-    np.testing.assert_array_equal(after["codewords"][after["ema_count"] >= 1], before["codewords"][before["ema_count"] >= 1])
+    np.testing.assert_array_equal(
+        after["codewords"][after["ema_count"] >= 1], before["codewords"][before["ema_count"] >= 1]
+    )
     bad = tc.apply_overrides(cfg, ["model.num_codes=64"])
     with pytest.raises(Exception, match="num_codes"):
         driver.train(bad, tmp_path / "c", toy_root, init_from=tmp_path / "a", progress=False)

@@ -15,7 +15,12 @@ from torch.nn.utils.rnn import pack_padded_sequence
 
 
 def _head(hidden: int, out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(2 * hidden, hidden), nn.LayerNorm(hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, out))
+    return nn.Sequential(
+        nn.Linear(2 * hidden, hidden),
+        nn.LayerNorm(hidden),
+        nn.LeakyReLU(0.2),
+        nn.Linear(hidden, out),
+    )
 
 
 class MovementConvEncoder(nn.Module):
@@ -64,7 +69,9 @@ class TextEncoderBiGRUCo(_BiGRUEncoder):
         self.output_net = _head(hidden_size, output_size)
         self.hidden = nn.Parameter(torch.randn(2, 1, hidden_size))
 
-    def forward(self, word_embs: torch.Tensor, pos_onehot: torch.Tensor, cap_lens: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, word_embs: torch.Tensor, pos_onehot: torch.Tensor, cap_lens: torch.Tensor
+    ) -> torch.Tensor:
         return self._encode(self.input_emb(word_embs + self.pos_emb(pos_onehot)), cap_lens)
 
 
@@ -78,7 +85,9 @@ def build(dim_pose=263, dim_word=300, dim_pos=15, mov_hidden=512, mov_latent=512
 
 
 @torch.no_grad()
-def embed_motions(movement, motion, features_norm: torch.Tensor, lengths: torch.Tensor, unit_length: int = 4):
+def embed_motions(
+    movement, motion, features_norm: torch.Tensor, lengths: torch.Tensor, unit_length: int = 4
+):
     """As the evaluator wrapper: drop the 4 foot-contact dims, movement encoder, lengths // unit."""
     movements = movement(features_norm[..., :-4])
     return motion(movements, lengths // unit_length)

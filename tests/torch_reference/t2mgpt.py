@@ -1,4 +1,5 @@
-"""Torch versions of T2M-GPT's VQ-VAE and text-to-motion transformer, for parity tests and benchmarks.
+"""Torch versions of T2M-GPT's VQ-VAE and text-to-motion transformer, for parity tests and
+benchmarks.
 
 Written for this project from the documented facts (module structure, state-dict names and
 shapes, layer order, sampling rule), not copied from any repository:
@@ -59,7 +60,12 @@ class Encoder(nn.Module):
         filter_t, pad_t = stride_t * 2, stride_t // 2
         layers = [nn.Conv1d(input_dim, width, 3, 1, 1), nn.ReLU()]
         for _ in range(down_t):
-            layers.append(nn.Sequential(nn.Conv1d(width, width, filter_t, stride_t, pad_t), Resnet1D(width, depth, growth)))
+            layers.append(
+                nn.Sequential(
+                    nn.Conv1d(width, width, filter_t, stride_t, pad_t),
+                    Resnet1D(width, depth, growth),
+                )
+            )
         layers.append(nn.Conv1d(width, code_dim, 3, 1, 1))
         self.model = nn.Sequential(*layers)
 
@@ -72,9 +78,18 @@ class Decoder(nn.Module):
         super().__init__()
         layers = [nn.Conv1d(code_dim, width, 3, 1, 1), nn.ReLU()]
         for _ in range(down_t):
-            layers.append(nn.Sequential(Resnet1D(width, depth, growth), nn.Upsample(scale_factor=stride_t, mode="nearest"),
-                                        nn.Conv1d(width, width, 3, 1, 1)))
-        layers += [nn.Conv1d(width, width, 3, 1, 1), nn.ReLU(), nn.Conv1d(width, input_dim, 3, 1, 1)]
+            layers.append(
+                nn.Sequential(
+                    Resnet1D(width, depth, growth),
+                    nn.Upsample(scale_factor=stride_t, mode="nearest"),
+                    nn.Conv1d(width, width, 3, 1, 1),
+                )
+            )
+        layers += [
+            nn.Conv1d(width, width, 3, 1, 1),
+            nn.ReLU(),
+            nn.Conv1d(width, input_dim, 3, 1, 1),
+        ]
         self.model = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -109,7 +124,9 @@ class QuantizeEMAReset(nn.Module):
     def quantize(self, x: torch.Tensor) -> torch.Tensor:
         """(N, D) -> (N,) nearest code (squared distance ||x||^2 - 2 x.c + ||c||^2)."""
         k = self.codebook.t()
-        dist = torch.sum(x**2, dim=-1, keepdim=True) - 2 * x @ k + torch.sum(k**2, dim=0, keepdim=True)
+        dist = (
+            torch.sum(x**2, dim=-1, keepdim=True) - 2 * x @ k + torch.sum(k**2, dim=0, keepdim=True)
+        )
         return torch.argmin(dist, dim=-1)
 
     def dequantize(self, idx: torch.Tensor) -> torch.Tensor:
@@ -125,7 +142,9 @@ class QuantizeEMAReset(nn.Module):
         self.code_sum = self.mu * self.code_sum + (1.0 - self.mu) * code_sum
         self.code_count = self.mu * self.code_count + (1.0 - self.mu) * code_count
         usage = (self.code_count >= 1.0).float().view(-1, 1)
-        self.codebook = usage * (self.code_sum / self.code_count.view(-1, 1)) + (1 - usage) * code_rand
+        self.codebook = (
+            usage * (self.code_sum / self.code_count.view(-1, 1)) + (1 - usage) * code_rand
+        )
         p = code_count / torch.sum(code_count)
         return torch.exp(-torch.sum(p * torch.log(p + 1e-7)))
 
@@ -153,11 +172,24 @@ class VQVAE251(nn.Module):
 
 
 class HumanVQVAE(nn.Module):
-    """Public API in (B, T, D) layout, as T2M-GPT's: encode, forward, forward_decoder (batched here)."""
+    """Public API in (B, T, D) layout, as T2M-GPT's: encode, forward, forward_decoder (batched
+    here)."""
 
-    def __init__(self, input_dim=263, num_codes=512, code_dim=512, down_t=2, stride_t=2, width=512, depth=3, growth=3):
+    def __init__(
+        self,
+        input_dim=263,
+        num_codes=512,
+        code_dim=512,
+        down_t=2,
+        stride_t=2,
+        width=512,
+        depth=3,
+        growth=3,
+    ):
         super().__init__()
-        self.vqvae = VQVAE251(input_dim, num_codes, code_dim, down_t, stride_t, width, depth, growth)
+        self.vqvae = VQVAE251(
+            input_dim, num_codes, code_dim, down_t, stride_t, width, depth, growth
+        )
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """(B, T, D) -> (B, T // 4) int64 codes."""
@@ -206,7 +238,10 @@ class CausalSelfAttention(nn.Module):
         self.attn_drop = nn.Dropout(dropout)
         self.resid_drop = nn.Dropout(dropout)
         self.proj = nn.Linear(embed_dim, embed_dim)
-        self.register_buffer("mask", torch.tril(torch.ones(block_size, block_size)).view(1, 1, block_size, block_size))
+        self.register_buffer(
+            "mask",
+            torch.tril(torch.ones(block_size, block_size)).view(1, 1, block_size, block_size),
+        )
         self.n_head = n_head
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -241,7 +276,9 @@ class PositionEmbedding(nn.Module):
     def __init__(self, block_size: int, embed_dim: int):
         super().__init__()
         pos = torch.arange(block_size, dtype=torch.float32).unsqueeze(1)
-        omega = torch.exp(torch.arange(0, embed_dim, 2, dtype=torch.float32) * (-math.log(10000.0) / embed_dim))
+        omega = torch.exp(
+            torch.arange(0, embed_dim, 2, dtype=torch.float32) * (-math.log(10000.0) / embed_dim)
+        )
         table = torch.zeros(block_size, embed_dim)
         table[:, 0::2] = torch.sin(pos * omega)
         table[:, 1::2] = torch.cos(pos * omega)
@@ -263,27 +300,37 @@ def _init_weights(module: nn.Module) -> None:
 
 
 class CrossCondTransBase(nn.Module):
-    def __init__(self, num_codes, embed_dim, clip_dim, block_size, num_layers, n_head, dropout, fc_rate):
+    def __init__(
+        self, num_codes, embed_dim, clip_dim, block_size, num_layers, n_head, dropout, fc_rate
+    ):
         super().__init__()
         self.tok_emb = nn.Embedding(num_codes + 2, embed_dim)
         self.cond_emb = nn.Linear(clip_dim, embed_dim)
         self.pos_embedding = nn.Embedding(block_size, embed_dim)  # in the state dict, never used
         self.drop = nn.Dropout(dropout)  # never used
-        self.blocks = nn.Sequential(*[Block(embed_dim, block_size, n_head, dropout, fc_rate) for _ in range(num_layers)])
+        self.blocks = nn.Sequential(
+            *[Block(embed_dim, block_size, n_head, dropout, fc_rate) for _ in range(num_layers)]
+        )
         self.pos_embed = PositionEmbedding(block_size, embed_dim)
         self.block_size = block_size
         self.apply(_init_weights)
 
     def forward(self, idx: torch.Tensor | None, clip: torch.Tensor) -> torch.Tensor:
         cond = self.cond_emb(clip).unsqueeze(1)
-        x = cond if idx is None or idx.shape[1] == 0 else torch.cat([cond, self.tok_emb(idx)], dim=1)
+        x = (
+            cond
+            if idx is None or idx.shape[1] == 0
+            else torch.cat([cond, self.tok_emb(idx)], dim=1)
+        )
         return self.blocks(self.pos_embed(x))
 
 
 class CrossCondTransHead(nn.Module):
     def __init__(self, num_codes, embed_dim, block_size, num_layers, n_head, dropout, fc_rate):
         super().__init__()
-        self.blocks = nn.Sequential(*[Block(embed_dim, block_size, n_head, dropout, fc_rate) for _ in range(num_layers)])
+        self.blocks = nn.Sequential(
+            *[Block(embed_dim, block_size, n_head, dropout, fc_rate) for _ in range(num_layers)]
+        )
         self.ln_f = nn.LayerNorm(embed_dim)
         self.head = nn.Linear(embed_dim, num_codes + 1, bias=False)
         self.apply(_init_weights)
@@ -293,11 +340,24 @@ class CrossCondTransHead(nn.Module):
 
 
 class Text2MotionTransformer(nn.Module):
-    def __init__(self, num_codes=512, embed_dim=1024, clip_dim=512, block_size=51, num_layers=9, n_head=16,
-                 dropout=0.1, fc_rate=4):
+    def __init__(
+        self,
+        num_codes=512,
+        embed_dim=1024,
+        clip_dim=512,
+        block_size=51,
+        num_layers=9,
+        n_head=16,
+        dropout=0.1,
+        fc_rate=4,
+    ):
         super().__init__()
-        self.trans_base = CrossCondTransBase(num_codes, embed_dim, clip_dim, block_size, num_layers, n_head, dropout, fc_rate)
-        self.trans_head = CrossCondTransHead(num_codes, embed_dim, block_size, num_layers, n_head, dropout, fc_rate)
+        self.trans_base = CrossCondTransBase(
+            num_codes, embed_dim, clip_dim, block_size, num_layers, n_head, dropout, fc_rate
+        )
+        self.trans_head = CrossCondTransHead(
+            num_codes, embed_dim, block_size, num_layers, n_head, dropout, fc_rate
+        )
         self.block_size = block_size
         self.num_codes = num_codes
 
@@ -307,7 +367,8 @@ class Text2MotionTransformer(nn.Module):
 
 @torch.no_grad()
 def greedy_sample(model: Text2MotionTransformer, clip: torch.Tensor) -> list[int]:
-    """T2M-GPT's loop for one (1, clip_dim) feature: argmax, stop at END, <= block_size - 1 tokens."""
+    """T2M-GPT's loop for one (1, clip_dim) feature: argmax, stop at END, <= block_size - 1
+    tokens."""
     model.eval()
     end = model.num_codes
     xs = torch.zeros((1, 0), dtype=torch.long)

@@ -12,9 +12,19 @@ from typing import Any
 import jax
 import numpy as np
 
-from bmocap_jax.data import io
+from bmocap_jax import fileio
 
-LIBRARIES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "grain", "chex", "numpy", "scipy")
+LIBRARIES = (
+    "jax",
+    "jaxlib",
+    "flax",
+    "optax",
+    "orbax-checkpoint",
+    "grain",
+    "chex",
+    "numpy",
+    "scipy",
+)
 
 
 def library_versions() -> dict[str, str]:
@@ -27,11 +37,13 @@ def library_versions() -> dict[str, str]:
     return out
 
 
-def git_commit(path: str | Path = ".") -> str:
+def git_commit() -> str:
     """Commit of the package's own checkout, or 'unknown'."""
     repo = Path(__file__).resolve().parents[2]
     try:
-        out = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -50,7 +62,7 @@ def run_metadata(config: dict, seed: int) -> dict[str, Any]:
 
 
 def write_run_metadata(workdir: str | Path, config: dict, seed: int) -> None:
-    io.write_json(Path(workdir) / "run.json", run_metadata(config, seed))
+    fileio.write_json(Path(workdir) / "run.json", run_metadata(config, seed))
 
 
 def _plain(value):
@@ -69,7 +81,9 @@ class JsonlLogger:
         self._file = open(self.path, "a", encoding="utf-8")  # noqa: SIM115
 
     def log(self, record: dict[str, Any]) -> None:
-        self._file.write(json.dumps({k: _plain(v) for k, v in record.items()}, sort_keys=True) + "\n")
+        self._file.write(
+            json.dumps({k: _plain(v) for k, v in record.items()}, sort_keys=True) + "\n"
+        )
         self._file.flush()
 
     def close(self) -> None:
@@ -94,4 +108,4 @@ def truncate_jsonl(path: str | Path, step: int) -> None:
     path = Path(path)
     if path.exists():
         records = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
-        io.write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+        fileio.write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))

@@ -28,7 +28,9 @@ class TrainState:
             collections={} if collections is None else collections,
         )
 
-    def apply_gradients(self, grads, tx: optax.GradientTransformation, collections=None) -> TrainState:
+    def apply_gradients(
+        self, grads, tx: optax.GradientTransformation, collections=None
+    ) -> TrainState:
         updates, opt_state = tx.update(grads, self.opt_state, self.params)
         return self.replace(
             step=self.step + 1,

@@ -1,23 +1,16 @@
-"""Training, evaluation and use of the tokenizer: the effectful driver around `tokenizer.steps`.
-
-A workdir holds `checkpoints/` (orbax: train state + normaliser, data-iterator state, config),
-`log.jsonl` (one line per logged step) and `run.json` (resolved config, seed, git commit,
-library versions). Resume order: this workdir's latest checkpoint, else `init_from` (another
-workdir, or a converted T2M-GPT folder: params and the whole codebook collection, so the
-codebook is not re-initialised), else from scratch.
-"""
+"""Tokenizer stage: train (or resume) a VQ-VAE in a workdir, load it, evaluate it, tokenize a
+dataset. The workdir layout and the resume order are in docs/tokenizer.md."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from functools import lru_cache, partial
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from bmocap_jax import fileio
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.configs.tokenizer import TokenizerConfig, config_from_dict
 from bmocap_jax.data import humanml3d as layout
@@ -25,11 +18,11 @@ from bmocap_jax.data import pipelines
 from bmocap_jax.data.sources import FeatureClips
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.normalization import Normalizer
+from bmocap_jax.infra import checkpointing, loop, sharding
+from bmocap_jax.infra.logging import truncate_jsonl, write_run_metadata
+from bmocap_jax.infra.state import TrainState
 from bmocap_jax.tokenizer import steps
-from bmocap_jax.tokenizer.model import VQVAE
-from bmocap_jax.training import checkpointing, loop, sharding
-from bmocap_jax.training.logging import truncate_jsonl, write_run_metadata
-from bmocap_jax.training.state import TrainState
+from bmocap_jax.tokenizer.inference import Tokenizer
 
 CHECKPOINTS = "checkpoints"
 LOG = "log.jsonl"
@@ -52,7 +45,9 @@ def normalizer_for(root: Path, mode: str) -> Normalizer:
     raise ConfigError(f"data.normalization must be 'dataset' or 'evaluator', got {mode!r}")
 
 
-def load_training_data(real_root: Path, synthetic_root: Path | None, cfg: TokenizerConfig) -> TrainingData:
+def load_training_data(
+    real_root: Path, synthetic_root: Path | None, cfg: TokenizerConfig
+) -> TrainingData:
     """Clips long enough for a window from the real split and (optionally) the synthetic folder."""
     window = cfg.data.window
     real = layout.load_split(real_root, cfg.data.split, min_frames=window)
@@ -64,17 +59,30 @@ def load_training_data(real_root: Path, synthetic_root: Path | None, cfg: Tokeni
         report["synthetic"] = syn.summary()
         syn_clips = FeatureClips.from_clips(syn.clips, source=1, min_frames=window)
     elif ratio[1] > 0:
-        raise ConfigError(f"ratio {cfg.data.ratio} needs synthetic data: pass --synthetic DIR (or --ratio 1:0)")
+        raise ConfigError(
+            f"ratio {cfg.data.ratio} needs synthetic data: pass --synthetic DIR (or --ratio 1:0)"
+        )
     real_clips = FeatureClips.from_clips(real.clips, source=0, min_frames=window)
     if len(real_clips) == 0 and ratio[0] > 0:
-        raise DataError(f"{real_root} [{cfg.data.split}]: no clip with at least {window} frames ({real.summary()})")
-    return TrainingData(real_clips, syn_clips, normalizer_for(real_root, cfg.data.normalization), report)
+        raise DataError(
+            f"{real_root} [{cfg.data.split}]: no clip with at least {window} frames "
+            f"({real.summary()})"
+        )
+    return TrainingData(
+        real_clips, syn_clips, normalizer_for(real_root, cfg.data.normalization), report
+    )
 
 
 def _batch_iterator(data: TrainingData, cfg: TokenizerConfig):
     ds = pipelines.training_batches(
-        data.real, data.synthetic, ratio=pipelines.parse_ratio(cfg.data.ratio), batch_size=cfg.data.batch_size,
-        window=cfg.data.window, seed=cfg.run.seed, mean=np.asarray(data.normalizer.mean), std=np.asarray(data.normalizer.std),
+        data.real,
+        data.synthetic,
+        ratio=pipelines.parse_ratio(cfg.data.ratio),
+        batch_size=cfg.data.batch_size,
+        window=cfg.data.window,
+        seed=cfg.run.seed,
+        mean=np.asarray(data.normalizer.mean),
+        std=np.asarray(data.normalizer.std),
     )
     return iter(ds.to_iter_dataset())
 
@@ -84,44 +92,15 @@ def _checkpoint_tree(state: TrainState, normalizer: Normalizer) -> dict:
 
 
 
-class Tokenizer:
-    """A trained tokenizer: model, variables and normaliser, with jitted encode/decode."""
-
-    def __init__(self, model: VQVAE, variables: dict, normalizer: Normalizer, config: TokenizerConfig):
-        self.model = model
-        self.variables = variables
-        self.normalizer = normalizer
-        self.config = config
-
-    @property
-    def downsampling(self) -> int:
-        return self.model.downsampling
-
-    @property
-    def num_codes(self) -> int:
-        return self.model.num_codes
-
-    def encode(self, features: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-        """Unnormalised features (B, T, 263), T a multiple of 4 -> codes (B, T/4)."""
-        x = self.normalizer.normalize(jnp.asarray(features, jnp.float32))
-        return np.asarray(steps.encode(self.variables, x, None if mask is None else jnp.asarray(mask), self.model))
-
-    def decode(self, codes: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-        """Codes (B, L) -> unnormalised features (B, 4L, 263)."""
-        out = steps.decode(self.variables, jnp.asarray(codes, jnp.int32), None if mask is None else jnp.asarray(mask), self.model)
-        return np.asarray(self.normalizer.denormalize(out))
-
-    def reconstruct(self, features: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        x = self.normalizer.normalize(jnp.asarray(features, jnp.float32))
-        recon, codes = steps.reconstruct(self.variables, x, None if mask is None else jnp.asarray(mask), self.model)
-        return np.asarray(self.normalizer.denormalize(recon)), np.asarray(codes)
-
-
 def _abstract_tree(cfg: TokenizerConfig, mesh) -> dict:
     model = steps.build_model(cfg.model, cfg.quantizer)
     tx = steps.make_optimizer(cfg.optim)
-    shapes = jax.eval_shape(lambda: _checkpoint_tree(steps.init_state(model, tx, cfg.run.seed, cfg.data.window),
-                                                     Normalizer.identity(cfg.model.input_dim)))
+    shapes = jax.eval_shape(
+        lambda: _checkpoint_tree(
+            steps.init_state(model, tx, cfg.run.seed, cfg.data.window),
+            Normalizer.identity(cfg.model.input_dim),
+        )
+    )
     return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
 
 
@@ -129,59 +108,65 @@ def load_tokenizer(workdir: str | Path, step: int | None = None) -> Tokenizer:
     """The tokenizer of a training workdir (latest checkpoint by default)."""
     ckpt_dir = Path(workdir) / CHECKPOINTS
     if not ckpt_dir.is_dir():
-        raise DataError(f"{workdir}: no tokenizer checkpoints (expected {ckpt_dir}); train with 'bmocap tokenizer train'")
+        raise DataError(
+            f"{workdir}: no tokenizer checkpoints (expected {ckpt_dir}); "
+            "train with 'bmocap tokenizer train'"
+        )
     with checkpointing.Checkpointer(ckpt_dir) as ckpt:
         cfg = config_from_dict(ckpt.read_config(step))
         tree, _, _ = ckpt.restore(_abstract_tree(cfg, sharding.make_mesh(1)), step)
     state: TrainState = tree["train_state"]
     if not bool(state.collections["codebook"]["quantizer"]["initialized"]):
-        raise DataError(f"{workdir}: the checkpoint's codebook was never initialised (no training step ran)")
+        raise DataError(
+            f"{workdir}: the checkpoint's codebook was never initialised (no training step ran)"
+        )
     model = steps.build_model(cfg.model, cfg.quantizer)
     return Tokenizer(model, state.variables(), tree["normalizer"], cfg)
 
 
-def _init_from(path: Path, state: TrainState, cfg: TokenizerConfig) -> tuple[TrainState, Normalizer | None]:
+def _init_from(
+    path: Path, state: TrainState, cfg: TokenizerConfig
+) -> tuple[TrainState, Normalizer | None]:
     """Params and codebook from another workdir, or from T2M-GPT weights (a folder written by
     `bmocap import-t2mgpt`, or the VQ .pth itself): fresh optimiser and step 0. A T2M-GPT codebook
     seeds the EMA state (`interop.t2mgpt.seed_codebook`), so it is not re-initialised."""
     from bmocap_jax.interop import t2mgpt
 
-    if t2mgpt.is_converted_folder(path) or path.is_file():
-        vq = t2mgpt.load_vqvae(path)
-        config_base.check_same_model({"model": dataclasses.asdict(vq.config)}, cfg, str(path))
-        if vq.normalizer is None and cfg.data.normalization != "evaluator":
-            import warnings
+    pretrained = t2mgpt.is_converted_folder(path) or path.is_file()
+    source = t2mgpt.load_vqvae(path) if pretrained else load_tokenizer(path)
+    config_base.check_same_model(config_base.to_dict(source.config), cfg, str(path))
+    if source.normalizer is None and cfg.data.normalization != "evaluator":
+        import warnings
 
-            warnings.warn(f"{path}: no normalisation statistics stored with these T2M-GPT weights (import them with "
-                          "--meta); they expect T2M-GPT's evaluator-scaled std, and this run normalises with the "
-                          "dataset's Mean/Std (use --set data.normalization=evaluator)", stacklevel=2)
-        collections = {"codebook": vq.variables["codebook"]}
-        return state.replace(params=vq.variables["params"], collections=collections), vq.normalizer
-    other = load_tokenizer(path)
-    config_base.check_same_model(config_base.to_dict(other.config), cfg, str(path))
-    params = other.variables["params"]
-    collections = {"codebook": other.variables["codebook"]}
-    return state.replace(params=params, collections=collections), other.normalizer
-
-
-def _step_key(cfg: TokenizerConfig) -> dict:
-    """The config fields the compiled step depends on."""
-    d = config_base.to_dict(cfg)
-    return {k: d[k] for k in ("model", "quantizer", "loss", "optim")} | {"seed": cfg.run.seed}
+        warnings.warn(
+            f"{path}: no normalisation statistics stored with these T2M-GPT weights "
+            "(import them with "
+            "--meta); they expect T2M-GPT's evaluator-scaled std, and this run normalises with the "
+            "dataset's Mean/Std (use --set data.normalization=evaluator)",
+            stacklevel=2,
+        )
+    collections = {"codebook": source.variables["codebook"]}
+    return state.replace(
+        params=source.variables["params"], collections=collections
+    ), source.normalizer
 
 
 @lru_cache(maxsize=4)
-def _jitted_step(key: str, n_dev: int):
-    """The jitted, sharded train step for a config (cached: training the same model again in one
-    process, as resuming, the demo and sweeps do, compiles once)."""
-    fields = json.loads(key)
-    seed = fields.pop("seed")
-    cfg = config_from_dict({**fields, "run": {"seed": seed}})
+def _jitted_step(model_cfg, quantizer_cfg, loss_cfg, optim_cfg, seed: int, n_dev: int):
+    """The jitted, sharded train step, cached on the frozen configs it depends on: training the
+    same model again in one process (resume, the demo, sweeps) compiles once."""
     mesh = sharding.make_mesh(n_dev)
     return jax.jit(
-        partial(steps.train_step, model=steps.build_model(cfg.model, cfg.quantizer), tx=steps.make_optimizer(cfg.optim),
-                loss=cfg.loss, seed=cfg.run.seed, schedule=steps.learning_rate_schedule(cfg.optim)),
-        in_shardings=(sharding.replicated(mesh), sharding.batch_sharded(mesh)), out_shardings=(sharding.replicated(mesh),) * 2,
+        partial(
+            steps.train_step,
+            model=steps.build_model(model_cfg, quantizer_cfg),
+            tx=steps.make_optimizer(optim_cfg),
+            loss=loss_cfg,
+            seed=seed,
+            schedule=steps.learning_rate_schedule(optim_cfg),
+        ),
+        in_shardings=(sharding.replicated(mesh), sharding.batch_sharded(mesh)),
+        out_shardings=(sharding.replicated(mesh),) * 2,
         donate_argnums=0,
     )
 
@@ -202,11 +187,15 @@ def train(
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    data = load_training_data(Path(real_root), None if synthetic_root is None else Path(synthetic_root), cfg)
+    data = load_training_data(
+        Path(real_root), None if synthetic_root is None else Path(synthetic_root), cfg
+    )
     n_dev = cfg.run.devices or jax.device_count()
     mesh = sharding.make_mesh(n_dev)
     if cfg.data.batch_size % n_dev:
-        raise ConfigError(f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices")
+        raise ConfigError(
+            f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices"
+        )
     model = steps.build_model(cfg.model, cfg.quantizer)
     tx = steps.make_optimizer(cfg.optim)
     repl = sharding.replicated(mesh)
@@ -236,23 +225,51 @@ def train(
     if data_state is not None:
         iterator.set_state(data_state)
     state = jax.device_put(state, repl)
-    write_run_metadata(workdir, {"tokenizer": config_base.to_dict(cfg), "real": str(real_root),
-                                 "synthetic": None if synthetic_root is None else str(synthetic_root),
-                                 "init_from": None if init_from is None else str(init_from)}, cfg.run.seed)
+    write_run_metadata(
+        workdir,
+        {
+            "tokenizer": config_base.to_dict(cfg),
+            "real": str(real_root),
+            "synthetic": None if synthetic_root is None else str(synthetic_root),
+            "init_from": None if init_from is None else str(init_from),
+        },
+        cfg.run.seed,
+    )
     truncate_jsonl(workdir / LOG, start)
 
-    step_fn = _jitted_step(json.dumps(_step_key(cfg), sort_keys=True), n_dev)
+    step_fn = _jitted_step(cfg.model, cfg.quantizer, cfg.loss, cfg.optim, cfg.run.seed, n_dev)
     config_dict = config_base.to_dict(cfg)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
     state, last = loop.run_steps(
-        step_fn, state, iterator, mesh, start=start, end=end, batch_keys=("features", "source"),
-        log_path=workdir / LOG, log_every=cfg.run.log_every, checkpoint_every=cfg.run.checkpoint_every,
-        save=lambda done, st, data_state: ckpt.save(done, _checkpoint_tree(st, normalizer), data_state, config_dict),
-        postfix=lambda m: {"loss": f"{m['loss']:.4f}", "ppl": f"{m['perplexity']:.0f}", "dead": int(m["dead_codes_reset"])},
-        desc="tokenizer", progress=progress,
+        step_fn,
+        state,
+        iterator,
+        mesh,
+        start=start,
+        end=end,
+        batch_keys=("features", "source"),
+        log_path=workdir / LOG,
+        log_every=cfg.run.log_every,
+        checkpoint_every=cfg.run.checkpoint_every,
+        save=lambda done, st, data_state: ckpt.save(
+            done, _checkpoint_tree(st, normalizer), data_state, config_dict
+        ),
+        postfix=lambda m: {
+            "loss": f"{m['loss']:.4f}",
+            "ppl": f"{m['perplexity']:.0f}",
+            "dead": int(m["dead_codes_reset"]),
+        },
+        desc="tokenizer",
+        progress=progress,
     )
     ckpt.close()
-    return {"workdir": str(workdir), "steps": end, "resumed_from": resumed_from, "last": last, "data": data.report}
+    return {
+        "workdir": str(workdir),
+        "steps": end,
+        "resumed_from": resumed_from,
+        "last": last,
+        "data": data.report,
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -272,8 +289,9 @@ def evaluate(
     MPJPE is the mean over every valid frame and joint (frames of all clips pooled, as the
     paper's per-sequence definition extended to a set), positions from the ric slice, no
     alignment (global positions, so root drift integrated over a clip counts);
-    `mpjpe_root_aligned_mm` subtracts each frame's root joint first (the pose alone). Clips are cropped to a multiple of 4 frames and evaluated in padded batches with
-    masks (equal to evaluating each clip alone).
+    `mpjpe_root_aligned_mm` subtracts each frame's root joint first (the pose alone). Clips are
+    cropped to a multiple of 4 frames and evaluated in padded batches with masks (equal to
+    evaluating each clip alone).
     """
     from bmocap_jax.evaluation import metrics
     from bmocap_jax.features import humanml3d as codec
@@ -289,8 +307,10 @@ def evaluate(
     err_count: dict[str, int] = {}
     root_aligned_sum = 0.0
     all_codes, all_masks = [], []
-    for padded, mask, idx in pipelines.iterate_padded(feats, batch_size, multiple=tokenizer.downsampling):
-        recon, codes = tokenizer.reconstruct(padded, mask)
+    for padded, mask, idx in pipelines.iterate_padded(
+        feats, batch_size, multiple=tokenizer.downsampling
+    ):
+        recon, codes = tokenizer.reconstruct_raw(padded, mask)
         code_mask = mask[:, :: tokenizer.downsampling]
         pred = codec.decode(recon, mask)
         true = codec.decode(padded, mask)
@@ -330,8 +350,6 @@ def tokenize_dataset(tokenizer: Tokenizer, root: str | Path, out: str | Path, sp
     """Write each clip's codes as OUT/ID.npy (int32, (L,)); clips cropped to a multiple of 4."""
     from tqdm import tqdm
 
-    from bmocap_jax.data import io
-
     result = layout.load_split(root, split, min_frames=tokenizer.downsampling)
     clips = result.clips
     feats = [c.features for c in clips]
@@ -339,25 +357,37 @@ def tokenize_dataset(tokenizer: Tokenizer, root: str | Path, out: str | Path, sp
     written = 0
     batches = list(pipelines.iterate_padded(feats, batch_size, multiple=tokenizer.downsampling))
     for padded, mask, idx in tqdm(batches, desc="tokenize", disable=not progress):
-        codes = tokenizer.encode(padded, mask)
+        codes = tokenizer.encode_raw(padded, mask)
         for b, i in enumerate(idx):
             if i < 0:
                 continue
             n = int(mask[b].sum()) // tokenizer.downsampling
-            io.save_npy(out / f"{clips[i].id}.npy", codes[b, :n].astype(np.int32))
+            fileio.save_npy(out / f"{clips[i].id}.npy", codes[b, :n].astype(np.int32))
             written += 1
-    io.write_json(out / "tokens.json", {"tokenizer_config": config_base.to_dict(tokenizer.config), "source": str(root),
-                                       "split": split, "clips": written, "problems": [p.id for p in result.problems]})
+    fileio.write_json(
+        out / "tokens.json",
+        {
+            "tokenizer_config": config_base.to_dict(tokenizer.config),
+            "source": str(root),
+            "split": split,
+            "clips": written,
+            "problems": [p.id for p in result.problems],
+        },
+    )
     return {"clips": written, "problems": len(result.problems), "out": str(out)}
 
 
-def reconstruct_clips(tokenizer: Tokenizer, features: list[np.ndarray], batch_size: int = 16) -> list[np.ndarray]:
+def reconstruct_clips(
+    tokenizer: Tokenizer, features: list[np.ndarray], batch_size: int = 16
+) -> list[np.ndarray]:
     """Whole-clip reconstructions (unnormalised), each as long as its input: the clip is
     reconstructed cropped to a multiple of 4 frames and its last 0-3 frames repeat the last
     reconstructed frame."""
     out: list[np.ndarray | None] = [None] * len(features)
-    for padded, mask, idx in pipelines.iterate_padded(features, batch_size, multiple=tokenizer.downsampling):
-        recon, _ = tokenizer.reconstruct(padded, mask)
+    for padded, mask, idx in pipelines.iterate_padded(
+        features, batch_size, multiple=tokenizer.downsampling
+    ):
+        recon, _ = tokenizer.reconstruct_raw(padded, mask)
         for b, i in enumerate(idx):
             if i < 0:
                 continue
@@ -368,19 +398,28 @@ def reconstruct_clips(tokenizer: Tokenizer, features: list[np.ndarray], batch_si
     return out
 
 
-def reconstruction_fid(tokenizer: Tokenizer, evaluator_path: str | Path, root: str | Path, split: str = "test",
-                       seed: int = 0, repeats: int = 20) -> dict:
+def reconstruction_fid(
+    tokenizer: Tokenizer,
+    evaluator_path: str | Path,
+    root: str | Path,
+    split: str = "test",
+    seed: int = 0,
+    repeats: int = 20,
+) -> dict:
     """Reconstruction FID (and R-precision of the reconstructions) with a text-motion evaluator,
     through the same protocol as `bmocap eval motions` (20 repeats, 95% intervals)."""
     from bmocap_jax.data import text_motion as tm
     from bmocap_jax.evaluation import protocol
-    from bmocap_jax.training.evaluator import load_evaluator
+    from bmocap_jax.interop.t2m_evaluator import load_evaluator
 
     evaluator = load_evaluator(evaluator_path)
     loaded = layout.load_split(root, split, captions=True, min_frames=tokenizer.downsampling)
     items = tm.build_eval_items(loaded.clips)
     if len(items) < 32:
-        raise DataError(f"{root} [{split}]: {len(items)} captioned clips with 40 <= frames < 200; FID needs at least 32")
+        raise DataError(
+            f"{root} [{split}]: {len(items)} captioned clips with 40 <= frames < 200; "
+            "FID needs at least 32"
+        )
     features = {c.id: c.features for c in loaded.clips}
     recon = dict(zip(features, reconstruct_clips(tokenizer, list(features.values()))))
     results = protocol.evaluate(evaluator, items, features, recon, repeats=repeats, seed=seed)
@@ -392,3 +431,40 @@ def reconstruction_fid(tokenizer: Tokenizer, evaluator_path: str | Path, root: s
         "r_precision_top1_real": gt["r_precision_top1"]["mean"],
         "evaluation": results,
     }
+
+
+def encode_file(tokenizer: Tokenizer, features: Path, out: Path) -> dict:
+    """Codes of a (T, 263) or (N, T, 263) feature file (cropped to a multiple of the
+    downsampling)."""
+    feats = layout.validate_features(
+        layout.load_npy(features), str(features), min_frames=tokenizer.downsampling
+    )
+    single = feats.ndim == 2
+    batch = feats[None] if single else feats
+    n = (batch.shape[1] // tokenizer.downsampling) * tokenizer.downsampling
+    codes = tokenizer.encode_raw(batch[:, :n])
+    codes = codes[0] if single else codes
+    fileio.save_npy(out, codes)
+    return {
+        "shape": codes.shape,
+        "frames": n,
+        "cropped_from": batch.shape[1] if n != batch.shape[1] else None,
+    }
+
+
+def decode_file(tokenizer: Tokenizer, codes_path: Path, out: Path) -> dict:
+    """Unnormalised features of an (L,) or (N, L) code file."""
+    codes = layout.load_npy(codes_path)
+    if codes.ndim not in (1, 2) or not np.issubdtype(codes.dtype, np.integer):
+        raise DataError(
+            f"{codes_path}: expected integer codes of shape (L,) or (N, L), "
+            f"got {codes.dtype} {codes.shape}"
+        )
+    if codes.size and (codes.min() < 0 or codes.max() >= tokenizer.num_codes):
+        raise DataError(
+            f"{codes_path}: codes must lie in [0, {tokenizer.num_codes}), "
+            f"got [{codes.min()}, {codes.max()}]"
+        )
+    feats = tokenizer.decode_raw(codes)
+    fileio.save_npy(out, feats)
+    return {"shape": feats.shape}

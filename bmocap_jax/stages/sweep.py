@@ -17,11 +17,11 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+from bmocap_jax import fileio
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.configs.tokenizer import TokenizerConfig
-from bmocap_jax.data import io
 from bmocap_jax.errors import ConfigError
-from bmocap_jax.training import tokenizer as driver
+from bmocap_jax.stages import tokenizer as driver
 
 
 def load_experiment(path: str | Path):
@@ -39,12 +39,18 @@ def load_experiment(path: str | Path):
 
 def member_name(overrides: dict) -> str:
     text = json.dumps(overrides, sort_keys=True)
-    short = "-".join(f"{k.split('.')[-1]}{v}".replace(":", "to") for k, v in sorted(overrides.items()))
+    short = "-".join(
+        f"{k.split('.')[-1]}{v}".replace(":", "to") for k, v in sorted(overrides.items())
+    )
     return f"{short}-{hashlib.sha256(text.encode()).hexdigest()[:8]}"
 
 
-def member_config(base: TokenizerConfig, overrides: dict, extra: Sequence[str] = ()) -> TokenizerConfig:
-    items = [f"{k}={json.dumps(v) if isinstance(v, (list, tuple)) else v}" for k, v in overrides.items()]
+def member_config(
+    base: TokenizerConfig, overrides: dict, extra: Sequence[str] = ()
+) -> TokenizerConfig:
+    items = [
+        f"{k}={json.dumps(v) if isinstance(v, (list, tuple)) else v}" for k, v in overrides.items()
+    ]
     return config_base.apply_overrides(base, [*extra, *items])
 
 
@@ -70,18 +76,28 @@ def run_sweep(
         name = member_name(overrides)
         mdir = workdir / name
         mdir.mkdir(parents=True, exist_ok=True)
-        io.write_json(mdir / "member.json", {"index": index, "overrides": overrides, "seed": cfg.run.seed,
-                                            "extra_overrides": list(extra_overrides), "experiment": str(experiment)})
+        fileio.write_json(
+            mdir / "member.json",
+            {
+                "index": index,
+                "overrides": overrides,
+                "seed": cfg.run.seed,
+                "extra_overrides": list(extra_overrides),
+                "experiment": str(experiment),
+            },
+        )
         if progress:
             print(f"[{index + 1}/{len(members)}] {name}")
         uses_synthetic = cfg.data.ratio.split(":")[1].strip() != "0"
-        train = driver.train(cfg, mdir, real_root, synthetic_root if uses_synthetic else None, progress=progress)
+        train = driver.train(
+            cfg, mdir, real_root, synthetic_root if uses_synthetic else None, progress=progress
+        )
         tokenizer = driver.load_tokenizer(mdir)
         row = {"member": name, **{k: v for k, v in overrides.items()}, "seed": cfg.run.seed,
                "steps": train["steps"], "final_loss": train["last"].get("loss")}
         for split in eval_splits:
             result = driver.evaluate(tokenizer, real_root, split)
-            io.write_json(mdir / f"eval_{split}.json", result)
+            fileio.write_json(mdir / f"eval_{split}.json", result)
             row[f"mpjpe_mm[{split}]"] = result["mpjpe_mm"]
             row[f"mpjpe_root_aligned_mm[{split}]"] = result["mpjpe_root_aligned_mm"]
             row[f"utilization[{split}]"] = result["utilization"]
@@ -99,10 +115,10 @@ def write_results(workdir: Path, rows: list[dict]) -> None:
     for r in rows:
         cells = [f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys]
         lines.append("| " + " | ".join(cells) + " |")
-    io.write_text(workdir / "results.md", "\n".join(lines) + "\n")
+    fileio.write_text(workdir / "results.md", "\n".join(lines) + "\n")
     buf = _io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    io.write_text(workdir / "results.csv", buf.getvalue())
-    io.write_json(workdir / "results.json", rows)
+    fileio.write_text(workdir / "results.csv", buf.getvalue())
+    fileio.write_json(workdir / "results.json", rows)

@@ -1,17 +1,6 @@
-"""`bmocap synth`: a synthetic dataset in the HumanML3D layout, written in resumable shards.
-
-OUT/
-  new_joint_vecs/ID.npy, new_joints/ID.npy   64-row synthetic motions (IDs syn_SSSSS_KKKK)
-  shards/SSSSS.json                          written last, after all of a shard's clips: a shard
-                                             with this file is complete and is skipped on re-runs
-  all.txt, train.txt, Mean.npy, Std.npy      written when every shard is complete
-  provenance.json                            config, seed, prior, source clips, retention, counts
-  provenance/SSSSS.npz                       per motion: source clip, generations, prior scores
-
-Source clips are split into fixed shards of `shard_clips` clips in the order of the source
-split. Each clip's randomness derives from (seed, its index in the split), so a shard gives the
-same motions whenever it runs; an interrupted shard is recomputed whole (its files are written
-atomically, and its manifest only after them).
+"""`bmocap synth`: a synthetic dataset in the HumanML3D layout, written in resumable shards whose
+motions do not depend on when they run. Layout and resume rules:
+docs/synthesis.md#bmocap-synth-the-synthetic-dataset.
 """
 
 from __future__ import annotations
@@ -22,15 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from bmocap_jax import rng
+from bmocap_jax import fileio, rng
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.data import io
 from bmocap_jax.errors import DataError
 from bmocap_jax.features.normalization import group_averaged_stats
+from bmocap_jax.infra.logging import library_versions
 from bmocap_jax.synthesis import pipeline
 from bmocap_jax.synthesis.evolution import EvolutionParams
-from bmocap_jax.training.logging import library_versions
 
 SHARDS_DIR = "shards"
 PROVENANCE_DIR = "provenance"
@@ -52,7 +40,8 @@ def shard_manifest(out: Path, shard: int) -> Path:
 def _recover_fn(trajectory: Path | None):
     if trajectory is None:
         return None
-    from bmocap_jax.training.trajectory import load_trajectory_model, recover_trajectory
+    from bmocap_jax.stages.trajectory import load_trajectory_model
+    from bmocap_jax.synthesis.trajectory import recover_trajectory
 
     model = load_trajectory_model(trajectory)
     # The heading of a pelvis-centred motion comes from its body (hips and shoulders), so the
@@ -85,37 +74,69 @@ def synthesize_dataset(
         saved = json.loads(previous.read_text()).get("config", {})
         changed = config_base.diff(saved, config)
         if changed:
-            raise DataError(f"{out} was synthesised with other settings ({'; '.join(changed)}); use another OUT")
-    io.write_json(previous, {"config": config, "complete": False, "versions": library_versions()})
+            raise DataError(
+                f"{out} was synthesised with other settings ({'; '.join(changed)}); use another OUT"
+            )
+    fileio.write_json(
+        previous, {"config": config, "complete": False, "versions": library_versions()}
+    )
     recover = _recover_fn(None if trajectory is None else Path(trajectory))
-    shards = [list(range(i, min(i + cfg.shard_clips, len(clips)))) for i in range(0, len(clips), cfg.shard_clips)]
+    shards = [
+        list(range(i, min(i + cfg.shard_clips, len(clips))))
+        for i in range(0, len(clips), cfg.shard_clips)
+    ]
     todo = [s for s in range(len(shards)) if not shard_manifest(out, s).is_file()]
     if max_shards is not None:
         todo = todo[:max_shards]
     key = rng.root_key(cfg.seed)
     for shard in tqdm(todo, desc="synth shards", disable=not progress):
         members = shards[shard]
-        result = pipeline.synthesize(key, [clips[i].joints for i in members], cfg.synthesis, cfg.evolution, prior,
-                                     recover, clip_indices=np.array(members))
+        result = pipeline.synthesize(
+            key,
+            [clips[i].joints for i in members],
+            cfg.synthesis,
+            cfg.evolution,
+            prior,
+            recover,
+            clip_indices=np.array(members),
+        )
         ids = [f"syn_{shard:05d}_{k:04d}" for k in range(result["features"].shape[0])]
         for k, clip_id in enumerate(ids):
-            layout.write_clip(out, clip_id, joints=result["new_joints"][k], features=result["features"][k])
+            layout.write_clip(
+                out, clip_id, joints=result["new_joints"][k], features=result["features"][k]
+            )
         buf_path = out / PROVENANCE_DIR / f"{shard:05d}.npz"
-        with io.atomic_path(buf_path) as tmp:
+        with fileio.atomic_path(buf_path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, source=np.array([clips[members[g]].id for g in result["group"]]),
-                         **{k: result[k] for k in ("start_generation", "end_generation", "start_score", "end_score")})
+                np.savez(
+                    fh,
+                    source=np.array([clips[members[g]].id for g in result["group"]]),
+                    **{
+                        k: result[k]
+                        for k in ("start_generation", "end_generation", "start_score", "end_score")
+                    },
+                )
         stats = result["stats"]
-        io.write_json(shard_manifest(out, shard), {
-            "shard": shard, "ids": ids, "sources": [clips[i].id for i in members],
-            "source_poses": result["source_poses"].tolist(), "population": result["population"].tolist(),
-            "motions_wanted": result["wanted"].tolist(), "candidates": int(stats.candidates.sum()),
-            "kept": int(stats.kept.sum()), "population_per_generation": stats.total_population.tolist(),
-        })
+        fileio.write_json(
+            shard_manifest(out, shard),
+            {
+                "shard": shard,
+                "ids": ids,
+                "sources": [clips[i].id for i in members],
+                "source_poses": result["source_poses"].tolist(),
+                "population": result["population"].tolist(),
+                "motions_wanted": result["wanted"].tolist(),
+                "candidates": int(stats.candidates.sum()),
+                "kept": int(stats.kept.sum()),
+                "population_per_generation": stats.total_population.tolist(),
+            },
+        )
     return finalize(out, len(shards), config, len(clips), sum(c.num_frames for c in clips))
 
 
-def finalize(out: Path, num_shards: int, config: dict, source_clips: int, source_frames: int) -> dict:
+def finalize(
+    out: Path, num_shards: int, config: dict, source_clips: int, source_frames: int
+) -> dict:
     """When every shard is complete: split files, Mean/Std and the provenance summary."""
     manifests = [shard_manifest(out, s) for s in range(num_shards)]
     done = [json.loads(m.read_text()) for m in manifests if m.is_file()]
@@ -135,12 +156,21 @@ def finalize(out: Path, num_shards: int, config: dict, source_clips: int, source
     mean, std = group_averaged_stats(feats)
     layout.write_mean_std(out, mean, std)
     rows = len(ids) * (config["synth"]["synthesis"]["frames"] - 1)
-    summary.update({
-        "complete": True, "motions": len(ids), "frames": rows, "multiplier_achieved": rows / max(source_frames, 1),
-        "candidates": candidates, "kept": kept, "retention": kept / candidates if candidates else float("nan"),
-        "population_per_generation": per_gen.tolist(),
-        "growth_per_generation": (per_gen[1:] / np.maximum(per_gen[:-1], 1)).round(4).tolist(),
-    })
-    io.write_json(out / "provenance.json", {"config": config, "complete": True, "summary": summary,
-                                           "versions": library_versions()})
+    summary.update(
+        {
+            "complete": True,
+            "motions": len(ids),
+            "frames": rows,
+            "multiplier_achieved": rows / max(source_frames, 1),
+            "candidates": candidates,
+            "kept": kept,
+            "retention": kept / candidates if candidates else float("nan"),
+            "population_per_generation": per_gen.tolist(),
+            "growth_per_generation": (per_gen[1:] / np.maximum(per_gen[:-1], 1)).round(4).tolist(),
+        }
+    )
+    fileio.write_json(
+        out / "provenance.json",
+        {"config": config, "complete": True, "summary": summary, "versions": library_versions()},
+    )
     return summary

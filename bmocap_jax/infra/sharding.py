@@ -33,7 +33,7 @@ def batch_sharded(mesh: Mesh, axis: str = DATA_AXIS) -> NamedSharding:
 
 def put_batch(batch, mesh: Mesh):
     """Place a host batch (pytree of arrays with a leading batch axis) across the mesh."""
-    sharding = batch_sharded(mesh)
+    sharding = batch_sharded(mesh, mesh.axis_names[0])
     return jax.tree.map(lambda x: jax.device_put(x, sharding), batch)
 
 

@@ -42,7 +42,9 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return list(self._manager.all_steps())
 
-    def save(self, step: int, state: Any, data_state: dict | None = None, config: dict | None = None) -> None:
+    def save(
+        self, step: int, state: Any, data_state: dict | None = None, config: dict | None = None
+    ) -> None:
         args = {"state": ocp.args.StandardSave(state)}
         args["data"] = ocp.args.JsonSave(data_state or {})
         args["config"] = ocp.args.JsonSave(config or {})
@@ -69,7 +71,9 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise DataError(f"no checkpoint in {self.directory}")
-        restored = self._manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+        restored = self._manager.restore(
+            step, args=ocp.args.Composite(config=ocp.args.JsonRestore())
+        )
         return dict(restored.config or {})
 
     def close(self) -> None:

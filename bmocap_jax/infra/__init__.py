@@ -1,0 +1,1 @@
+"""Infrastructure below the models: train state, orbax checkpoints, meshes, the step loop, logs."""

@@ -1,0 +1,99 @@
+"""The step loop the training drivers share: batches -> sharded jitted step -> JSONL log and
+progress bar -> (optional evaluation) -> checkpoints. The drivers build the step, the state, the
+batch source and the checkpoint contents."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Protocol
+
+import jax
+from jax.sharding import Mesh
+
+from bmocap_jax.errors import DataError
+from bmocap_jax.infra import sharding
+from bmocap_jax.infra.logging import JsonlLogger
+
+
+class BatchSource(Protocol):
+    """What the loop reads batches from: a grain iterator, or any object with these two."""
+
+    def __next__(self) -> dict: ...
+
+    def get_state(self) -> dict: ...
+
+
+def _put(batch: dict, mesh: Mesh) -> dict:
+    """Arrays split over the mesh along their leading (batch) axis; scalars replicated."""
+    split, repl = sharding.batch_sharded(mesh), sharding.replicated(mesh)
+    return jax.tree.map(lambda x: jax.device_put(x, split if x.ndim else repl), batch)
+
+
+def run_steps(
+    step_fn: Callable,
+    state,
+    iterator: BatchSource,
+    mesh: Mesh,
+    *,
+    start: int,
+    end: int,
+    batch_keys: Sequence[str],
+    log_path: Path,
+    log_every: int,
+    checkpoint_every: int,
+    save: Callable[[int, object, dict], None],
+    postfix: Callable[[dict], dict],
+    desc: str,
+    progress: bool = True,
+    step_args: tuple = (),
+    total: int | None = None,
+    log_fields: dict | None = None,
+    require_finite: str | None = None,
+    evaluate: Callable[[int, object], dict] | None = None,
+    evaluate_every: int = 0,
+):
+    """Run steps start..end-1; log every `log_every`, `save(step, state, iterator state)` every
+    `checkpoint_every` and at the end. Returns (state, the last logged metrics).
+
+    `total`: the step the whole run ends at when this call runs only a part of it (one stage of
+    several; default `end`): the bar counts to it and only `total` is always logged and saved.
+    `log_fields` are added to every logged record; a logged `require_finite` metric that is not
+    finite raises DataError. `evaluate(step, state)` runs after the log every `evaluate_every`
+    steps and at `total`; a non-empty result is logged as its own record.
+    """
+    from tqdm import tqdm
+
+    total = end if total is None else total
+    last: dict = {}
+    t0 = time.perf_counter()
+    with JsonlLogger(log_path) as log:
+        bar = tqdm(range(start, end), desc=desc, disable=not progress, initial=start, total=total)
+        for step in bar:
+            batch = next(iterator)
+            batch = _put({k: batch[k] for k in batch_keys}, mesh)
+            state, metrics = step_fn(state, batch, *step_args)
+            if mesh.size > 1:
+                jax.block_until_ready(metrics)  # multi-device CPU collectives must not pile up
+            done = step + 1
+            if done % log_every == 0 or done == total:
+                last = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                if require_finite is not None and not math.isfinite(last[require_finite]):
+                    raise DataError(f"{desc} training diverged at step {done} "
+                                    f"({require_finite} {last[require_finite]})")
+                last.update(log_fields or {})
+                last["step"] = done
+                last["seconds"] = time.perf_counter() - t0
+                log.log(last)
+                bar.set_postfix(postfix(last))
+            if evaluate is not None and (
+                (evaluate_every and done % evaluate_every == 0) or done == total
+            ):
+                result = evaluate(done, state)
+                if result:
+                    log.log({"step": done, **result})
+            if done % checkpoint_every == 0 or done == total:
+                save(done, state, iterator.get_state())
+    return state, last

@@ -1,1 +1,0 @@
-"""Training state, checkpointing, device meshes and logging shared by all trainers."""
