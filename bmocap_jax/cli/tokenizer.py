@@ -69,12 +69,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     dec.set_defaults(func=run_decode)
 
     tok = sub.add_parser(
-        "tokenize", help="re-tokenise a whole dataset (the generator's training targets)"
+        "tokenize",
+        help="tokenise a dataset split into a text-token folder (the generator's training data)",
+        description="T2M-GPT's dataset_tokenize: the clips of --split (train) with "
+        "40 <= frames < 200, each cropped once to a multiple of the tokenizer's downsampling at "
+        "a seeded random offset -> OUT/ID.npy and OUT/tokens.json (docs/generator.md).",
     )
-    tok.add_argument("--workdir", type=Path, required=True)
-    tok.add_argument("--data", type=Path, required=True)
-    tok.add_argument("--out", type=Path, required=True)
-    tok.add_argument("--split", default="all")
+    tok.add_argument("--workdir", type=Path, required=True, help="the tokenizer's workdir")
+    tok.add_argument("--data", type=Path, required=True, help="dataset (HumanML3D layout)")
+    tok.add_argument("--out", type=Path, required=True, help="the token folder to write")
+    tok.add_argument("--split", default="train", help="split to tokenise (default: train)")
+    tok.add_argument("--seed", type=int, default=0, help="seed of the crop offsets (default 0)")
+    tok.add_argument("--batch-size", type=int, default=16, help="clips per encoder batch")
+    tok.add_argument("--no-progress", action="store_true", help="no progress bar")
     tok.set_defaults(func=run_tokenize)
 
 
@@ -178,6 +185,23 @@ def run_decode(args: argparse.Namespace) -> int:
 
 def run_tokenize(args: argparse.Namespace) -> int:
     tokenizer = driver.load_tokenizer(args.workdir)
-    out = driver.tokenize_dataset(tokenizer, args.data, args.out, args.split)
-    print(f"wrote {out['clips']} token files to {args.out} ({out['problems']} clips skipped)")
+    out = driver.tokenize_dataset(
+        tokenizer,
+        args.data,
+        args.out,
+        args.split,
+        seed=args.seed,
+        batch_size=args.batch_size,
+        progress=not args.no_progress,
+    )
+    print(
+        f"wrote {out['clips']} token files and tokens.json to {args.out} "
+        f"(split {out['split']}, seed {out['seed']}, tokenizer {out['tokenizer_hash'][:12]})"
+    )
+    print(
+        f"skipped {out['skipped']} clips: {out['too_short']} too short "
+        f"(< {out['min_frames']} frames), {out['too_long']} too long "
+        f"(>= {out['max_frames']} frames), {out['problems']} missing or broken "
+        "(listed under 'skipped' in tokens.json)"
+    )
     return 0

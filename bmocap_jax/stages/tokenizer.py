@@ -345,36 +345,131 @@ def evaluate(
     }
 
 
-def tokenize_dataset(tokenizer: Tokenizer, root: str | Path, out: str | Path, split: str = "all",
-                     batch_size: int = 16, progress: bool = True) -> dict:
-    """Write each clip's codes as OUT/ID.npy (int32, (L,)); clips cropped to a multiple of 4."""
+def tokenizer_hash(tokenizer: Tokenizer) -> str:
+    """The tokenizer's identity for token folders: its model + quantizer config and codebook
+    (`data.text_tokens.tokenizer_fingerprint`)."""
+    from bmocap_jax.data import text_tokens
+
+    return text_tokens.tokenizer_fingerprint(
+        config_base.to_dict(tokenizer.config.model),
+        config_base.to_dict(tokenizer.config.quantizer),
+        np.asarray(tokenizer.variables["codebook"]["quantizer"]["codewords"]),
+    )
+
+
+def crop_window(seed: int, clip_id: str, frames: int, unit: int) -> tuple[int, int]:
+    """(offset, length) of a clip's one crop: length floor(frames / unit) * unit, offset uniform
+    in [0, frames - length] from numpy.random.default_rng([seed, crc32(clip_id)]) only (so it
+    does not depend on clip order or batching)."""
+    import zlib
+
+    length = (frames // unit) * unit
+    rng = np.random.default_rng([int(seed), zlib.crc32(clip_id.encode("utf-8"))])
+    return int(rng.integers(0, frames - length + 1)), length
+
+
+def tokenize_dataset(
+    tokenizer: Tokenizer,
+    root: str | Path,
+    out: str | Path,
+    split: str = "train",
+    *,
+    seed: int = 0,
+    batch_size: int = 16,
+    min_frames: int = 40,
+    max_frames: int = 200,
+    progress: bool = True,
+) -> dict:
+    """T2M-GPT's dataset_tokenize.py: the clips of SPLIT with min_frames <= frames < max_frames,
+    each cropped once (`crop_window`), encoded in eval mode in padded batches -> OUT/ID.npy
+    (int32, (L,)); then OUT/tokens.json (written last; format in data/text_tokens.py and
+    docs/generator.md). Other clips are listed under `skipped` with the reason."""
     from tqdm import tqdm
 
-    result = layout.load_split(root, split, min_frames=tokenizer.downsampling)
-    clips = result.clips
-    feats = [c.features for c in clips]
+    from bmocap_jax.data import text_tokens
+
+    if batch_size < 1:
+        raise ConfigError(f"--batch-size must be at least 1, got {batch_size}")
+    unit = tokenizer.downsampling
+    if min_frames < unit or max_frames <= min_frames:
+        raise ConfigError(
+            f"frame limits must satisfy {unit} <= min_frames < max_frames, "
+            f"got {min_frames} and {max_frames}"
+        )
+    result = layout.load_split(root, split, captions=True)
+    skipped = [{"id": p.id, "reason": p.reason} for p in result.problems]
+    counts = {"too_short": 0, "too_long": 0, "problems": len(result.problems)}
+    clips, crops = [], []
+    for clip in result.clips:
+        n = clip.num_frames
+        if n < min_frames:
+            counts["too_short"] += 1
+            skipped.append({"id": clip.id, "reason": f"too short: {n} frames < {min_frames}"})
+        elif n >= max_frames:
+            counts["too_long"] += 1
+            skipped.append({"id": clip.id, "reason": f"too long: {n} frames >= {max_frames}"})
+        else:
+            clips.append(clip)
+            crops.append(crop_window(seed, clip.id, n, unit))
+    if not clips:
+        raise DataError(
+            f"{root} [{split}]: no clip with {min_frames} <= frames < {max_frames} to tokenize "
+            f"({result.summary()}; {counts['too_short']} too short, {counts['too_long']} too long)"
+        )
     out = Path(out)
-    written = 0
-    batches = list(pipelines.iterate_padded(feats, batch_size, multiple=tokenizer.downsampling))
-    for padded, mask, idx in tqdm(batches, desc="tokenize", disable=not progress):
-        codes = tokenizer.encode_raw(padded, mask)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / text_tokens.INDEX_FILE).unlink(missing_ok=True)  # no index until every file is new
+    feats = [c.features[o : o + m] for c, (o, m) in zip(clips, crops)]
+    entries: list[dict | None] = [None] * len(clips)
+    batches = pipelines.iterate_padded(feats, batch_size, multiple=unit)
+    total = -(-len(feats) // batch_size)
+    for padded, mask, idx in tqdm(batches, total=total, desc="tokenize", disable=not progress):
+        codes = np.asarray(tokenizer.encode_raw(padded, mask))
         for b, i in enumerate(idx):
             if i < 0:
                 continue
-            n = int(mask[b].sum()) // tokenizer.downsampling
-            fileio.save_npy(out / f"{clips[i].id}.npy", codes[b, :n].astype(np.int32))
-            written += 1
-    fileio.write_json(
-        out / "tokens.json",
-        {
-            "tokenizer_config": config_base.to_dict(tokenizer.config),
-            "source": str(root),
-            "split": split,
-            "clips": written,
-            "problems": [p.id for p in result.problems],
-        },
-    )
-    return {"clips": written, "problems": len(result.problems), "out": str(out)}
+            clip, (offset, length) = clips[i], crops[i]
+            row = codes[b, : length // unit].astype(np.int32)
+            fileio.save_npy(out / f"{clip.id}.npy", row)
+            entries[i] = {
+                "id": clip.id,
+                "source_frames": clip.num_frames,
+                "offset": offset,
+                "frames": length,
+                "num_tokens": int(row.shape[0]),
+                "captions": [
+                    {"text": c.text, "tokens": list(c.tokens), "start": c.start, "end": c.end}
+                    for c in clip.captions
+                ],
+            }
+    index = {
+        "format": text_tokens.FORMAT,
+        "version": text_tokens.VERSION,
+        "tokenizer_config": config_base.to_dict(tokenizer.config),
+        "tokenizer_hash": tokenizer_hash(tokenizer),
+        "num_codes": int(tokenizer.num_codes),
+        "downsampling": int(unit),
+        "dataset": str(Path(root).resolve()),
+        "split": split,
+        "seed": int(seed),
+        "min_frames": int(min_frames),
+        "max_frames": int(max_frames),
+        "counts": {"clips": len(entries), "skipped": len(skipped), **counts},
+        "clips": entries,
+        "skipped": skipped,
+    }
+    fileio.write_json(out / text_tokens.INDEX_FILE, index)  # last: a folder without it is none
+    return {
+        "clips": len(entries),
+        "skipped": len(skipped),
+        **counts,
+        "split": split,
+        "seed": int(seed),
+        "min_frames": int(min_frames),
+        "max_frames": int(max_frames),
+        "tokenizer_hash": index["tokenizer_hash"],
+        "out": str(out),
+    }
 
 
 def reconstruct_clips(

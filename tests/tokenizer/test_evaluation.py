@@ -198,9 +198,32 @@ def test_cli_train_eval_encode_decode_tokenize(toy_root, tmp_path, capsys):
         )
         == 0
     )
+    # T2M-GPT's defaults: the train split only (toy clips all have 40 <= frames < 200), each
+    # clip cropped once to a multiple of 4 frames at a seeded offset (tokens.json records it)
     written = sorted(p.stem for p in (tmp_path / "tokens").glob("*.npy"))
-    assert written == layout.read_split(toy_root, "all")
-    np.testing.assert_array_equal(np.load(tmp_path / "tokens" / "000000.npy"), codes)
+    assert written == layout.read_split(toy_root, "train")
+    index = json.loads((tmp_path / "tokens" / "tokens.json").read_text())
+    assert index["split"] == "train" and [c["id"] for c in index["clips"]] == written
+    clip = index["clips"][0]
+    cropped = layout.load_features(toy_root, clip["id"])
+    cropped = cropped[clip["offset"] : clip["offset"] + clip["frames"]]
+    np.save(tmp_path / "crop.npy", cropped)
+    assert (
+        main(
+            [
+                "tokenizer",
+                "encode",
+                "--workdir",
+                str(work),
+                str(tmp_path / "crop.npy"),
+                str(tmp_path / "crop_codes.npy"),
+            ]
+        )
+        == 0
+    )
+    np.testing.assert_array_equal(
+        np.load(tmp_path / "tokens" / f"{clip['id']}.npy"), np.load(tmp_path / "crop_codes.npy")
+    )
 
 
 def test_reconstruction_fid_is_zero_for_perfect_reconstruction(tmp_path):

@@ -1,0 +1,277 @@
+"""Generator stage: train or fine-tune the text-to-motion transformer on a token folder and a
+text-feature cache, in a workdir that resumes bit-identically (docs/generator.md)."""
+
+from __future__ import annotations
+
+from functools import lru_cache, partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bmocap_jax import rng
+from bmocap_jax.configs import base as config_base
+from bmocap_jax.configs.generator import GeneratorConfig, config_from_dict
+from bmocap_jax.data import text_tokens
+from bmocap_jax.errors import ConfigError, DataError
+from bmocap_jax.generator import steps as gsteps
+from bmocap_jax.generator.inference import Generator
+from bmocap_jax.infra import checkpointing, loop, sharding
+from bmocap_jax.infra.logging import truncate_jsonl, write_run_metadata
+from bmocap_jax.infra.state import TrainState
+from bmocap_jax.stages.text_features import load_text_features
+
+CHECKPOINTS = "checkpoints"
+LOG = "log.jsonl"
+
+
+def training_batches(tokens: Path, text_features: Path, cfg: GeneratorConfig):
+    """(grain dataset of batches, the token index, the text-feature meta) after every check:
+    the token folder's K is the model's, every caption has a text feature."""
+    index = text_tokens.read_token_index(tokens)
+    if int(index["num_codes"]) != cfg.model.num_codes:
+        raise ConfigError(
+            f"{tokens}: tokens of a tokenizer with K = {index['num_codes']}, the generator is "
+            f"configured for K = {cfg.model.num_codes} (--set model.num_codes={index['num_codes']})"
+        )
+    features, meta = load_text_features(text_features)
+    if features.dim != cfg.model.clip_dim:
+        raise ConfigError(
+            f"{text_features}: {features.dim}-dim text features, the generator expects "
+            f"model.clip_dim = {cfg.model.clip_dim}"
+        )
+    items = text_tokens.build_items(index)
+    if not items:
+        raise DataError(f"{tokens}: no training item (no clip with a usable caption)")
+    ds = text_tokens.text_token_batches(
+        items,
+        features,
+        batch_size=cfg.data.batch_size,
+        block_size=cfg.model.block_size,
+        num_codes=cfg.model.num_codes,
+        seed=cfg.run.seed,
+    )
+    return ds, index, meta
+
+
+@lru_cache(maxsize=4)
+def _jitted_step(model_cfg, optim_cfg, pkeep: float, seed: int, n_dev: int):
+    """The jitted, sharded train step, cached on the frozen configs it depends on."""
+    mesh = sharding.make_mesh(n_dev)
+    return jax.jit(
+        partial(
+            gsteps.train_step,
+            model=gsteps.build_model(model_cfg),
+            tx=gsteps.make_optimizer(optim_cfg),
+            seed=seed,
+            pkeep=pkeep,
+            schedule=gsteps.learning_rate_schedule(optim_cfg),
+        ),
+        in_shardings=(sharding.replicated(mesh), sharding.batch_sharded(mesh)),
+        out_shardings=(sharding.replicated(mesh),) * 2,
+        donate_argnums=0,
+    )
+
+
+def _abstract_state(cfg: GeneratorConfig, mesh) -> TrainState:
+    model, tx = gsteps.build_model(cfg.model), gsteps.make_optimizer(cfg.optim)
+    shapes = jax.eval_shape(lambda: gsteps.init_state(model, tx, cfg.run.seed))
+    return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
+
+
+def _flat_shapes(tree) -> dict[str, tuple[int, ...]]:
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {"/".join(str(k.key) for k in path): tuple(v.shape) for path, v in leaves}
+
+
+def pretrained_params(
+    source: Generator, cfg: GeneratorConfig, same_tokens: bool, where: str
+) -> tuple[dict, str]:
+    """The pretrained params fitted to this run's model: every tensor but the token rows must
+    match exactly; the token rows follow `cfg.init.token_rows` unless the tokens are the very
+    ones the pretrained model was trained on (then everything loads strictly)."""
+    want = _flat_shapes(
+        gsteps.init_state(
+            gsteps.build_model(cfg.model), gsteps.make_optimizer(cfg.optim), cfg.run.seed
+        ).params
+    )
+    have = _flat_shapes(source.params)
+    rows = {"trans_base/tok_emb/embedding", "trans_head/head/kernel"}
+    wrong = sorted(k for k in set(want) | set(have) if k not in rows and want.get(k) != have.get(k))
+    if wrong:
+        listed = "; ".join(f"{k}: {have.get(k)} vs {want.get(k)}" for k in wrong[:6])
+        raise ConfigError(
+            f"{where}: the pretrained generator does not fit the configured model ({listed}); "
+            "set model.embed_dim / num_layers / n_head / block_size / clip_dim to its sizes"
+        )
+    if same_tokens and source.config.num_codes == cfg.model.num_codes:
+        return source.params, "strict (same tokenizer)"
+    key = rng.stream_key(cfg.run.seed, "init")
+    params = gsteps.resize_token_rows(source.params, cfg.model.num_codes, cfg.init.token_rows, key)
+    return (
+        params,
+        f"token rows {cfg.init.token_rows}: K {source.config.num_codes} -> {cfg.model.num_codes}",
+    )
+
+
+def _load_pretrained(path: Path, cfg: GeneratorConfig, tokenizer_hash: str) -> tuple[dict, str]:
+    from bmocap_jax.interop import t2mgpt
+
+    if (path / CHECKPOINTS).is_dir():
+        source = load_generator(path)
+        same = source.meta.get("tokenizer_hash") == tokenizer_hash
+    else:
+        source = t2mgpt.load_transformer(path)
+        same = False  # T2M-GPT's codes come from its own tokenizer
+    return pretrained_params(source, cfg, same, str(path))
+
+
+def load_generator(workdir: str | Path, step: int | None = None) -> Generator:
+    """The generator of a training workdir (latest checkpoint by default)."""
+    ckpt_dir = Path(workdir) / CHECKPOINTS
+    if not ckpt_dir.is_dir():
+        raise DataError(
+            f"{workdir}: no generator checkpoints (expected {ckpt_dir}); train with "
+            "'bmocap generator train'"
+        )
+    with checkpointing.Checkpointer(ckpt_dir) as ckpt:
+        saved = ckpt.read_config(step)
+        cfg = config_from_dict(saved["generator"])
+        state, _, _ = ckpt.restore(_abstract_state(cfg, sharding.make_mesh(1)), step)
+    model = gsteps.build_model(cfg.model)
+    return Generator(
+        model,
+        state.params,
+        gsteps.gpt_config(cfg.model),
+        {"tokenizer_hash": saved.get("tokenizer_hash"), "workdir": str(workdir)},
+    )
+
+
+def train(
+    cfg: GeneratorConfig,
+    workdir: str | Path,
+    tokens: str | Path,
+    text_features: str | Path,
+    *,
+    init_from: str | Path | None = None,
+    progress: bool = True,
+    max_steps: int | None = None,
+) -> dict:
+    """Train (or resume, or fine-tune from `init_from`) a generator; returns run facts.
+
+    `max_steps` stops early (the schedule still follows cfg.run.steps) - used to test resuming.
+    """
+    workdir, tokens, text_features = Path(workdir), Path(tokens), Path(text_features)
+    ds, index, meta = training_batches(tokens, text_features, cfg)
+    n_dev = cfg.run.devices or jax.device_count()
+    if cfg.data.batch_size % n_dev:
+        raise ConfigError(
+            f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices"
+        )
+    mesh = sharding.make_mesh(n_dev)
+    workdir.mkdir(parents=True, exist_ok=True)
+    tokenizer_hash = index["tokenizer_hash"]
+    config_dict = {
+        "generator": config_base.to_dict(cfg),
+        "tokenizer_hash": tokenizer_hash,
+        "text_encoder": meta.get("fingerprint"),
+    }
+    iterator = iter(ds.to_iter_dataset())
+    ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
+    start = ckpt.latest_step()
+    if start is not None:
+        saved = ckpt.read_config(start)
+        config_base.check_same_model(saved["generator"], cfg, str(workdir))
+        if saved.get("tokenizer_hash") != tokenizer_hash:
+            raise DataError(
+                f"{workdir}: the run was trained on tokens of another tokenizer "
+                f"({saved.get('tokenizer_hash')}) than {tokens} ({tokenizer_hash})"
+            )
+        state, data_state, _ = ckpt.restore(_abstract_state(cfg, mesh), start)
+        iterator.set_state(data_state)
+        resumed_from = f"{workdir} step {start}"
+    else:
+        state = gsteps.init_state(
+            gsteps.build_model(cfg.model), gsteps.make_optimizer(cfg.optim), cfg.run.seed
+        )
+        resumed_from = None
+        if init_from is not None:
+            params, how = _load_pretrained(Path(init_from), cfg, tokenizer_hash)
+            state = state.replace(params=params)
+            resumed_from = f"init from {init_from} ({how})"
+        start = 0
+    state = jax.device_put(state, sharding.replicated(mesh))
+    write_run_metadata(
+        workdir,
+        {
+            **config_dict,
+            "tokens": str(tokens),
+            "text_features": str(text_features),
+            "init_from": None if init_from is None else str(init_from),
+        },
+        cfg.run.seed,
+    )
+    truncate_jsonl(workdir / LOG, start)
+    step_fn = _jitted_step(cfg.model, cfg.optim, cfg.data.pkeep, cfg.run.seed, n_dev)
+    end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
+    state, last = loop.run_steps(
+        step_fn,
+        state,
+        iterator,
+        mesh,
+        start=start,
+        end=end,
+        batch_keys=("text_feature", "tokens", "length"),
+        log_path=workdir / LOG,
+        log_every=cfg.run.log_every,
+        checkpoint_every=cfg.run.checkpoint_every,
+        save=lambda done, st, data_state: ckpt.save(done, st, data_state, config_dict),
+        postfix=lambda m: {"loss": f"{m['loss']:.3f}", "acc": f"{m['accuracy']:.2f}"},
+        desc="generator",
+        progress=progress,
+        require_finite="loss",
+    )
+    ckpt.close()
+    return {
+        "workdir": str(workdir),
+        "steps": end,
+        "resumed_from": resumed_from,
+        "last": last,
+        "items": len(index.get("clips", [])),
+        "tokenizer_hash": tokenizer_hash,
+    }
+
+
+def validation_loss(
+    generator: Generator,
+    tokens: Path,
+    text_features: Path,
+    batch_size: int = 32,
+    seed: int = 0,
+    batches: int = 4,
+) -> dict:
+    """Mean loss and accuracy without corruption or dropout over `batches` seeded batches."""
+    cfg = GeneratorConfig()
+    cfg = config_base.apply_overrides(
+        cfg,
+        [
+            f"model.num_codes={generator.config.num_codes}",
+            f"model.block_size={generator.config.block_size}",
+            f"model.clip_dim={generator.config.clip_dim}",
+            f"data.batch_size={batch_size}",
+            f"run.seed={seed}",
+        ],
+    )
+    ds, _, _ = training_batches(Path(tokens), Path(text_features), cfg)
+    it = iter(ds.to_iter_dataset())
+    losses, accs = [], []
+    fn = jax.jit(partial(gsteps.eval_loss, model=generator.model))
+    for _ in range(batches):
+        b = next(it)
+        loss, parts = fn(
+            generator.params, {k: jnp.asarray(b[k]) for k in ("text_feature", "tokens", "length")}
+        )
+        losses.append(float(loss))
+        accs.append(float(parts["accuracy"]))
+    return {"loss": float(np.mean(losses)), "accuracy": float(np.mean(accs)), "batches": batches}
