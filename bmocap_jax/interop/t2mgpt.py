@@ -588,3 +588,282 @@ def convert(
         _save_tensors(out / name, tensors, part)
     fileio.write_json(out / MANIFEST, {"format": FORMAT, "version": VERSION, **manifest})
     return read_manifest(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Export: models trained here -> T2M-GPT's own torch layout (the inverse of the conversion)
+
+EXPORT_FORMAT = "bmocap-t2mgpt-export"
+EXPORT_VERSION = 1
+EXPORT_VQ_FILE = "vqvae.pth"  # torch.save({'net': state_dict})
+EXPORT_GPT_FILE = "trans.pth"  # torch.save({'trans': state_dict})
+EXPORT_CONFIG = "config.json"
+EXPORT_MEAN, EXPORT_STD = "mean.npy", "std.npy"
+# T2M-GPT's module holds a learned table its forward never reads; it is written as zeros.
+POS_EMBEDDING_FILL = "zeros"
+_DATANAME = {263: "t2m", 251: "kit"}  # T2M-GPT picks its input width from args.dataname
+
+
+def _import_torch_for_export():
+    try:
+        import torch  # noqa: PLC0415 - optional dependency, imported on use
+    except ImportError as exc:
+        raise DataError(
+            "writing T2M-GPT's .pth files needs PyTorch: pip install 'bmocap_jax[torch]'"
+        ) from exc
+    return torch
+
+
+def _leaf(tree: Mapping, path: tuple[str, ...]) -> Any:
+    node: Any = tree
+    for p in path:
+        if not isinstance(node, Mapping) or p not in node:
+            return None
+        node = node[p]
+    return node
+
+
+def _leaf_paths(tree: Mapping, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    out = []
+    for k, v in tree.items():
+        out += _leaf_paths(v, prefix + (k,)) if isinstance(v, Mapping) else [prefix + (k,)]
+    return out
+
+
+def _export_map(tree: Mapping, name_map: NameMap, where: str) -> dict[str, np.ndarray]:
+    """Flax variables -> torch-named float32 arrays in torch shapes; every parameter must map.
+
+    `_convert_tensor`'s kinds are their own inverses: (k, in, out) -> (out, in, k), (in, out) ->
+    (out, in)."""
+    out: dict[str, np.ndarray] = {}
+    problems = []
+    for name, (path, shape, kind) in name_map.items():
+        leaf = _leaf(tree, path)
+        if leaf is None:
+            problems.append(f"missing {'/'.join(path)} (for {name})")
+            continue
+        a = np.ascontiguousarray(_convert_tensor(np.asarray(leaf), kind))
+        if a.shape != shape:
+            problems.append(f"{'/'.join(path)} {tuple(np.shape(leaf))} -> {name} {a.shape}, "
+                            f"T2M-GPT expects {shape}")
+        out[name] = a
+    mapped = {path for path, _, _ in name_map.values()}
+    extra = [p for p in _leaf_paths(tree) if p[0] == "params" and p not in mapped]
+    if extra:
+        problems.append("parameters with no T2M-GPT counterpart: "
+                        + ", ".join("/".join(p) for p in extra[:10])
+                        + (" ..." if len(extra) > 10 else ""))
+    if problems:
+        raise DataError(f"{where}: cannot be written in T2M-GPT's layout:\n  "
+                        + "\n  ".join(problems[:20]))
+    return out
+
+
+def export_vq_state_dict(tokenizer: Tokenizer) -> dict[str, np.ndarray]:
+    """A `Tokenizer` -> T2M-GPT's VQ state dict (`HumanVQVAE.state_dict()` names, torch shapes,
+    float32 numpy): the inverse of `convert_vq_state_dict`. Only the codewords of the codebook
+    collection are exported (T2M-GPT keeps its EMA state out of the state dict)."""
+    cfg = tokenizer.config.model
+    quantizer = _leaf(tokenizer.variables, ("codebook", "quantizer"))
+    if isinstance(quantizer, Mapping) and "initialized" in quantizer and not bool(
+        np.asarray(quantizer["initialized"])
+    ):
+        raise DataError("the tokenizer's codebook was never initialised (no training step ran): "
+                        "nothing meaningful to export")
+    sd = _export_map(tokenizer.variables, vq_name_map(cfg), "tokenizer")
+    check_state_dict(sd, vq_expected_shapes(cfg), "exported VQ state dict")
+    return sd
+
+
+def export_gpt_state_dict(generator: Generator) -> dict[str, np.ndarray]:
+    """A `Generator` -> T2M-GPT's transformer state dict (`Text2Motion_Transformer` names and
+    order, torch shapes, float32 numpy), with the entries its module has and the Flax model does
+    not: `trans_base.pos_embedding.weight` (zeros: never used by T2M-GPT's forward), every
+    `attn.mask` (the causal tril (1, 1, block, block)) and `trans_base.pos_embed.embed` (the fixed
+    sinusoid (block, 1, E)), so `load_state_dict(strict=True)` accepts it."""
+    cfg = generator.config
+    mapped = _export_map({"params": generator.params}, gpt_name_map(cfg), "generator")
+    b, e = cfg.block_size, cfg.embed_dim
+    tril = np.tril(np.ones((b, b), np.float32))[None, None]
+    sinusoid = np.ascontiguousarray(gpt_lib.sinusoid_table(b, e)[:, None, :])
+    sd: dict[str, np.ndarray] = {}
+    for name, a in mapped.items():  # torch's order: own params, own buffers, then children
+        if name.startswith("trans_head.") and "trans_base.pos_embed.embed" not in sd:
+            sd["trans_base.pos_embed.embed"] = sinusoid
+        if name.endswith(".attn.key.weight"):
+            sd[name.removesuffix("key.weight") + "mask"] = tril.copy()
+        sd[name] = a
+        if name == "trans_base.cond_emb.bias":
+            sd["trans_base.pos_embedding.weight"] = np.zeros((b, e), np.float32)
+    check_state_dict(sd, gpt_expected_shapes(cfg), "exported transformer state dict")
+    return sd
+
+
+def export_config(tokenizer: Tokenizer, generator: Generator | None = None) -> dict:
+    """The constructor arguments T2M-GPT needs (config.json, without the file hashes).
+
+    `vqvae`: `HumanVQVAE(args, **vqvae)`; `vqvae_args`: the fields of `args` it reads;
+    `transformer`: `Text2Motion_Transformer(**transformer)`; `flags`: the same as T2M-GPT
+    command-line options (train_t2m_trans.py, GPT_eval_multi.py, VQ_eval.py)."""
+    m = tokenizer.config.model
+    mu = float(getattr(getattr(tokenizer.config, "quantizer", None), "mu", 0.99))
+    vq = {
+        "nb_code": m.num_codes,
+        "code_dim": m.code_dim,
+        "output_emb_width": m.code_dim,  # the encoder's output is the quantizer's input
+        "down_t": m.down_t,
+        "stride_t": m.stride_t,
+        "width": m.width,
+        "depth": m.depth,
+        "dilation_growth_rate": m.dilation_growth,
+        "activation": m.activation,
+        "norm": None,
+    }
+    vq_args = {"dataname": _DATANAME.get(m.input_dim), "quantizer": "ema_reset", "mu": mu}
+    notes = []
+    if vq_args["dataname"] is None:
+        notes.append(f"input_dim {m.input_dim}: T2M-GPT's code builds 263 (t2m) or 251 (kit) "
+                     "inputs only; the state dict holds this width")
+    flags = [("--dataname", vq_args["dataname"] or "t2m"), ("--nb-code", m.num_codes),
+             ("--code-dim", m.code_dim), ("--output-emb-width", m.code_dim),
+             ("--down-t", m.down_t), ("--stride-t", m.stride_t), ("--width", m.width),
+             ("--depth", m.depth), ("--dilation-growth-rate", m.dilation_growth),
+             ("--vq-act", m.activation), ("--quantizer", "ema_reset"), ("--mu", mu)]
+    out: dict[str, Any] = {
+        "format": EXPORT_FORMAT,
+        "version": EXPORT_VERSION,
+        "input_dim": m.input_dim,
+        "vqvae": vq,
+        "vqvae_args": vq_args,
+    }
+    if generator is not None:
+        g = generator.config
+        out["transformer"] = {
+            "num_vq": g.num_codes,
+            "embed_dim": g.embed_dim,
+            "clip_dim": g.clip_dim,
+            "block_size": g.block_size,
+            "num_layers": g.num_layers,
+            "n_head": g.n_head,
+            "drop_out_rate": g.dropout,
+            "fc_rate": g.fc_rate,
+        }
+        out["pos_embedding"] = (
+            f"trans_base.pos_embedding.weight is {POS_EMBEDDING_FILL} (T2M-GPT's forward never "
+            "reads it); pos_embed.embed is the fixed sinusoid; attn.mask the causal tril"
+        )
+        flags += [("--block-size", g.block_size), ("--embed-dim-gpt", g.embed_dim),
+                  ("--clip-dim", g.clip_dim), ("--num-layers", g.num_layers),
+                  ("--n-head-gpt", g.n_head), ("--ff-rate", g.fc_rate),
+                  ("--drop-out-rate", g.dropout)]
+    out["flags"] = " ".join(f"{k} {v}" for k, v in flags)
+    if notes:
+        out["notes"] = notes
+    return out
+
+
+def _check_export_inputs(tokenizer: Tokenizer, generator: Generator | None) -> Normalizer:
+    if tokenizer.normalizer is None:
+        raise DataError(
+            "the tokenizer has no normalisation statistics: T2M-GPT needs the mean.npy/std.npy it "
+            "was trained with (for converted T2M-GPT weights: import them with --meta)"
+        )
+    dim = tokenizer.config.model.input_dim
+    mean = np.asarray(tokenizer.normalizer.mean, np.float32)
+    std = np.asarray(tokenizer.normalizer.std, np.float32)
+    if mean.shape != (dim,) or std.shape != (dim,):
+        raise DataError(f"the tokenizer's normaliser has shapes {mean.shape}/{std.shape}, "
+                        f"expected ({dim},)")
+    if generator is not None and generator.config.num_codes != tokenizer.config.model.num_codes:
+        raise ConfigError(
+            f"the generator predicts {generator.config.num_codes} codes and the tokenizer has "
+            f"{tokenizer.config.model.num_codes}: they were not trained together"
+        )
+    return Normalizer(jnp.asarray(mean), jnp.asarray(std))
+
+
+def _torch_save(torch, path: Path, key: str, sd: dict[str, np.ndarray]) -> None:
+    tensors = {}
+    for k, v in sd.items():
+        a = np.ascontiguousarray(v, np.float32)
+        tensors[k] = torch.from_numpy(a if a.flags.writeable else a.copy())
+    with fileio.atomic_path(path) as tmp:
+        torch.save({key: tensors}, str(tmp))
+
+
+def _read_export_config(folder: Path) -> dict | None:
+    path = folder / EXPORT_CONFIG
+    if not path.is_file():
+        return None
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return cfg if isinstance(cfg, dict) and cfg.get("format") == EXPORT_FORMAT else None
+
+
+def export(out: str | Path, tokenizer: Tokenizer, generator: Generator | None = None, *,
+           sources: dict | None = None) -> dict:
+    """Write T2M-GPT's torch layout into the folder `out`; returns config.json's content.
+
+    `out/vqvae.pth` ({'net': sd}), `out/trans.pth` ({'trans': sd}, with a generator),
+    `out/mean.npy`, `out/std.npy` (the tokenizer's normalisation, as T2M-GPT's meta folder holds
+    them) and `out/config.json` (`export_config` + each file's sha256). Everything is converted
+    and checked before anything is written; each file is written atomically; config.json is
+    removed first and written last, so a folder with a config.json is complete. Other files in
+    `out` are kept (a trans.pth of an earlier export without a generator now is removed).
+    `sources` (where the models came from) is stored in config.json as it is.
+    """
+    norm = _check_export_inputs(tokenizer, generator)
+    torch = _import_torch_for_export()
+    vq_sd = export_vq_state_dict(tokenizer)
+    gpt_sd = None if generator is None else export_gpt_state_dict(generator)
+    config = export_config(tokenizer, generator)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: exists and is not a folder")
+    old = _read_export_config(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / EXPORT_CONFIG).unlink(missing_ok=True)
+    _torch_save(torch, out / EXPORT_VQ_FILE, VQ_KEY, vq_sd)
+    files = {EXPORT_VQ_FILE: {"key": VQ_KEY, "entries": len(vq_sd)}}
+    if gpt_sd is not None:
+        _torch_save(torch, out / EXPORT_GPT_FILE, GPT_KEY, gpt_sd)
+        files[EXPORT_GPT_FILE] = {"key": GPT_KEY, "entries": len(gpt_sd)}
+    elif old is not None and EXPORT_GPT_FILE in old.get("files", {}):
+        (out / EXPORT_GPT_FILE).unlink(missing_ok=True)  # stale: from an earlier export
+    fileio.save_npy(out / EXPORT_MEAN, np.asarray(norm.mean, np.float32))
+    fileio.save_npy(out / EXPORT_STD, np.asarray(norm.std, np.float32))
+    files[EXPORT_MEAN] = {"shape": list(norm.mean.shape)}
+    files[EXPORT_STD] = {"shape": list(norm.std.shape)}
+    for name, info in files.items():
+        info["sha256"] = file_sha256(out / name)
+    config["files"] = files
+    if sources:
+        config["sources"] = sources
+    fileio.write_json(out / EXPORT_CONFIG, config)
+    return config
+
+
+def is_export_folder(path: str | Path) -> bool:
+    return Path(path).is_dir() and _read_export_config(Path(path)) is not None
+
+
+def load_export(folder: str | Path) -> tuple[Tokenizer, Generator | None]:
+    """An exported folder back as (Tokenizer with its normaliser, Generator or None); the
+    activation, dilation growth and head count come from config.json (reading needs torch)."""
+    folder = Path(folder)
+    config = _read_export_config(folder)
+    if config is None:
+        raise DataError(f"{folder}: no {EXPORT_CONFIG} of format {EXPORT_FORMAT} "
+                        "(write one with `bmocap export-t2mgpt`)")
+    vq = config["vqvae"]
+    tok = load_vqvae(folder / EXPORT_VQ_FILE, meta=folder,
+                     dilation_growth=int(vq["dilation_growth_rate"]), activation=vq["activation"])
+    gen = None
+    if "transformer" in config:
+        t = config["transformer"]
+        gen = load_transformer(folder / EXPORT_GPT_FILE, n_head=int(t["n_head"]))
+        cfg = dataclasses.replace(gen.config, dropout=float(t.get("drop_out_rate", 0.1)))
+        gen = Generator(gpt_lib.build_model(cfg), gen.params, cfg, gen.meta)
+    return tok, gen

@@ -175,7 +175,7 @@ def train(
     config_dict = {
         "generator": config_base.to_dict(cfg),
         "tokenizer_hash": tokenizer_hash,
-        "text_encoder": meta.get("fingerprint"),
+        "text_encoder": meta.get("encoder", {}).get("fingerprint"),
     }
     iterator = iter(ds.to_iter_dataset())
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)

@@ -107,6 +107,8 @@ def test_resume_is_bit_identical_and_logs_continue(setup, tmp_path):
         6,
     ]  # 3: where part 1 ended
     assert a.meta["tokenizer_hash"] == straight["tokenizer_hash"]
+    run = json.loads((tmp_path / "split" / "run.json").read_text())["config"]
+    assert run["text_encoder"] == HashedTextEncoder().fingerprint  # which encoder made its features
     # the same workdir with another K, or with another tokenizer's tokens of the same K, is refused
     with pytest.raises(BmocapError, match="num_codes: 32 != 48"):
         driver.train(

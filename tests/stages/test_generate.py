@@ -1,0 +1,197 @@
+"""`bmocap generate` on the embedded dataset: outputs, greedy and seeded sampling, batched decode,
+refused tokenizers and text encoders, the command."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bmocap_jax.cli.main import main as cli_main
+from bmocap_jax.configs import generator as gc
+from bmocap_jax.configs import tokenizer as tc
+from bmocap_jax.data import bvh, toy
+from bmocap_jax.data import humanml3d as layout
+from bmocap_jax.errors import BmocapError, ConfigError, DataError
+from bmocap_jax.features import humanml3d as codec
+from bmocap_jax.generator.text import HashedTextEncoder
+from bmocap_jax.stages import generate as driver
+from bmocap_jax.stages import generator as gen_stage
+from bmocap_jax.stages import text_features
+from bmocap_jax.stages import tokenizer as tok_stage
+from tests.stages.test_generator import GENERATOR, TOKENIZER
+
+PROMPTS = ["a person jumps and spins", "a person walks forward"]
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("generate")
+    data = root / "toy"
+    toy.write_toy_dataset(data, clips=24, seed=0, progress=False)
+    tok_dir = root / "tok"
+    tok_cfg = tc.get_config("cpu_small", TOKENIZER + ["model.num_codes=32"])
+    tok_stage.train(tok_cfg, tok_dir, data, progress=False)
+    tokenizer = tok_stage.load_tokenizer(tok_dir)
+    tok_stage.tokenize_dataset(tokenizer, data, root / "tokens", progress=False)
+    text_features.write_text_features(data, root / "text", HashedTextEncoder(), progress=False)
+    gen_dir = root / "gen"
+    gen_cfg = gc.get_config("cpu_small", GENERATOR + ["model.num_codes=32", "run.steps=2"])
+    gen_stage.train(gen_cfg, gen_dir, root / "tokens", root / "text", progress=False)
+    generator = driver.load_generator_source(gen_dir)
+    encoder, info = driver.resolve_text_encoder(generator)
+    return {
+        "root": root,
+        "tok_dir": tok_dir,
+        "gen_dir": gen_dir,
+        "tokenizer": tokenizer,
+        "generator": generator,
+        "encoder": encoder,
+        "info": info,
+    }
+
+
+def run(setup, out, prompts=PROMPTS, n=2, seed=0, greedy=False, **kw):
+    kw = {"bvh_files": False, "gifs": False, **kw}
+    return driver.generate(
+        setup["generator"], setup["tokenizer"], setup["encoder"], prompts, n, seed, greedy, out,
+        **kw,
+    )
+
+
+def test_outputs_have_consistent_shapes(setup, tmp_path):
+    assert setup["info"]["kind"] == "hashed" and setup["info"]["checked"]
+    out = tmp_path / "out"
+    summary = run(setup, out, bvh_files=True, gifs=True, gif_stride=8)
+    assert json.loads((out / driver.SAMPLES_FILE).read_text()) == json.loads(
+        json.dumps(summary)
+    )
+    samples = summary["samples"]
+    assert [(s["prompt_index"], s["sample"]) for s in samples] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert layout.read_split(out, "all") == [s["id"] for s in samples]
+    for s in samples:
+        frames = s["frames"]
+        assert frames == 4 * s["num_tokens"] == 4 * len(s["tokens"]) and s["seed"] == 0
+        assert all(0 <= t < 32 for t in s["tokens"])
+        assert layout.load_features(out, s["id"]).shape == (frames, 263)
+        joints = layout.load_joints(out, s["id"])
+        assert joints.shape == (frames, 22, 3) and np.isfinite(joints).all()
+        assert layout.read_captions(out / "texts" / f"{s['id']}.txt")[0].text == s["prompt"]
+        assert bvh.read_bvh(out / s["files"]["bvh"]).num_frames == frames
+        assert (out / s["files"]["gif"]).stat().st_size > 0
+    assert summary["tokenizer_hash"] == setup["generator"].meta["tokenizer_hash"]
+    with pytest.raises(ConfigError, match="exists"):  # no silent overwrite
+        run(setup, out)
+
+
+def test_greedy_is_deterministic_and_same_for_repeated_prompts(setup, tmp_path):
+    prompts = [PROMPTS[0], PROMPTS[0]]
+    a = run(setup, tmp_path / "a", prompts, n=2, seed=None, greedy=True)
+    b = run(setup, tmp_path / "b", prompts, n=2, seed=None, greedy=True)
+    tokens = [s["tokens"] for s in a["samples"]]
+    assert tokens == [s["tokens"] for s in b["samples"]]
+    assert all(t == tokens[0] for t in tokens) and a["samples"][0]["seed"] is None
+    first = layout.load_joints(tmp_path / "a", "000_000")
+    for s in a["samples"][1:]:
+        np.testing.assert_array_equal(layout.load_joints(tmp_path / "a", s["id"]), first)
+
+
+def test_seeded_sampling_is_reproducible_and_independent_of_n(setup, tmp_path):
+    gen, feats = setup["generator"], setup["encoder"].encode(PROMPTS)
+    t2, l2, _ = driver.sample_tokens(gen, feats, 2, 7, False)
+    again, _, _ = driver.sample_tokens(gen, feats, 2, 7, False)
+    t4, l4, _ = driver.sample_tokens(gen, feats, 4, 7, False)
+    other, _, _ = driver.sample_tokens(gen, feats, 2, 8, False)
+    np.testing.assert_array_equal(t2, again)
+    np.testing.assert_array_equal(t2, t4[:4])  # rows s * P + p: samples 0, 1 of both prompts
+    np.testing.assert_array_equal(l2, l4[:4])
+    assert not np.array_equal(t2, other)
+    assert len({tuple(r[:n]) for r, n in zip(t4, l4)}) > 1  # the samples differ
+    # through the whole stage: sample i of a prompt is the same with n = 2 and n = 4
+    a = run(setup, tmp_path / "n2", n=2, seed=7)
+    b = run(setup, tmp_path / "n4", n=4, seed=7)
+    by_id = {s["id"]: s["tokens"] for s in b["samples"]}
+    assert all(by_id[s["id"]] == s["tokens"] for s in a["samples"])
+    np.testing.assert_array_equal(
+        layout.load_features(tmp_path / "n2", "001_001"),
+        layout.load_features(tmp_path / "n4", "001_001"),
+    )
+
+
+def test_batched_decode_matches_each_sample_alone(setup):
+    tokenizer = setup["tokenizer"]
+    tokens, lengths, _ = driver.sample_tokens(
+        setup["generator"], setup["encoder"].encode(PROMPTS), 2, 3, False
+    )
+    feats, joints, mask = driver.decode_tokens(tokenizer, tokens, lengths)
+    assert feats.shape[:2] == joints.shape[:2] == mask.shape == (4, 4 * tokens.shape[1])
+    for row, n in enumerate(lengths):
+        alone = tokenizer.denormalize(tokenizer.decode_normalized(tokens[row, :n]))
+        np.testing.assert_allclose(feats[row, : 4 * n], alone, atol=1e-4)
+        np.testing.assert_allclose(
+            joints[row, : 4 * n], np.asarray(codec.decode(jnp.asarray(alone))), atol=1e-4
+        )
+        assert mask[row, : 4 * n].all() and not mask[row, 4 * n :].any()
+        assert (joints[row, 4 * n :] == 0).all()
+
+
+def test_wrong_tokenizer_or_encoder_is_refused(setup, tmp_path):
+    gen, tokenizer = setup["generator"], setup["tokenizer"]
+    variables = {
+        **tokenizer.variables,
+        "codebook": {
+            "quantizer": {
+                **tokenizer.variables["codebook"]["quantizer"],
+                "codewords": tokenizer.variables["codebook"]["quantizer"]["codewords"] + 1.0,
+            }
+        },
+    }
+    other = dataclasses.replace(tokenizer, variables=variables)
+    other_hash = tok_stage.tokenizer_hash(other)
+    with pytest.raises(DataError) as err:
+        run({**setup, "tokenizer": other}, tmp_path / "x")
+    assert gen.meta["tokenizer_hash"] in str(err.value) and other_hash in str(err.value)
+    wide = dataclasses.replace(gen, config=dataclasses.replace(gen.config, num_codes=48))
+    with pytest.raises(DataError, match="K = 48 .* K = 32"):
+        driver.check_tokenizer(wide, tokenizer)
+    assert not (tmp_path / "x").exists()
+    # a generator trained on other text features: the error says which
+    work = tmp_path / "gen"
+    shutil.copytree(setup["gen_dir"], work)
+    meta = json.loads((work / "run.json").read_text())
+    meta["config"]["text_encoder"] = "f" * 64
+    (work / "run.json").write_text(json.dumps(meta))
+    moved = driver.load_generator_source(work)
+    with pytest.raises(DataError, match="trained with text features of .*ffffffffffff"):
+        driver.resolve_text_encoder(moved, "hashed")
+    with pytest.raises(ConfigError, match="trained with text features of .*ffffffffffff"):
+        driver.resolve_text_encoder(moved)  # no encoder given and none to rebuild
+    with pytest.raises(BmocapError, match="CLIP"):
+        driver.resolve_text_encoder(gen, "clip")  # no weights
+
+
+def test_cli(setup, tmp_path, capsys):
+    args = [
+        "generate",
+        "--workdir", str(setup["gen_dir"]),
+        "--tokenizer", str(setup["tok_dir"]),
+        "--text", PROMPTS[0],
+        "--text", PROMPTS[1],
+        "--n", "2",
+        "--no-gif",
+        "--no-progress",
+        "--out", str(tmp_path / "out"),
+    ]
+    assert cli_main(args) == 0
+    assert "wrote 4 samples (2 prompts x 2, seed 0)" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "out" / driver.SAMPLES_FILE).read_text())
+    assert [s["id"] for s in summary["samples"]] == ["000_000", "000_001", "001_000", "001_001"]
+    assert (tmp_path / "out" / "bvh" / "000_000.bvh").is_file()
+    missing = tmp_path / "nowhere"
+    assert cli_main(["generate", "--workdir", str(missing), *args[3:]]) == 2
+    err = capsys.readouterr().err
+    assert f"{missing}: does not exist" in err and "generator workdir" in err
