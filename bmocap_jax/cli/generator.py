@@ -47,6 +47,36 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     train.add_argument("--resume", action="store_true", help="continue the run in --workdir")
     train.set_defaults(func=run_train)
+    ev = cmds.add_parser("eval", help="T2M-GPT's generation benchmark with 95%% intervals")
+    ev.add_argument(
+        "--workdir", type=Path, required=True, help="a generator workdir (or T2M-GPT weights)"
+    )
+    ev.add_argument(
+        "--tokenizer", type=Path, required=True, help="the tokenizer its tokens came from"
+    )
+    ev.add_argument(
+        "--data", type=Path, required=True, help="a captioned dataset (HumanML3D layout)"
+    )
+    ev.add_argument("--evaluator", type=Path, required=True, help="a text-motion evaluator folder")
+    ev.add_argument("--split", default="test")
+    ev.add_argument("--repeats", type=int, default=20)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument(
+        "--mm-samples",
+        type=int,
+        default=0,
+        help="generations per text for MultiModality (T2M-GPT: 30)",
+    )
+    ev.add_argument("--batch-size", type=int, default=32)
+    ev.add_argument("--text-features-encoder", choices=("hashed", "clip"), default=None)
+    ev.add_argument(
+        "--clip",
+        type=Path,
+        default=None,
+        help="CLIP weights, for a generator trained on CLIP features",
+    )
+    ev.add_argument("--out", type=Path, default=None, help="write the results as JSON")
+    ev.set_defaults(func=run_eval)
 
 
 def resolve_config(args: argparse.Namespace) -> generator_config.GeneratorConfig:
@@ -78,4 +108,35 @@ def run_train(args: argparse.Namespace) -> int:
     )
     if last:
         print(f"loss {last['loss']:.4f}  accuracy {last['accuracy']:.3f}")
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from bmocap_jax import fileio
+    from bmocap_jax.evaluation import protocol
+    from bmocap_jax.interop.t2m_evaluator import load_evaluator
+    from bmocap_jax.stages import generate
+
+    if args.repeats < 1:
+        raise ConfigError(f"--repeats must be at least 1, got {args.repeats}")
+    generator = generate.load_generator_source(args.workdir)
+    tokenizer = generate.load_tokenizer_source(args.tokenizer)
+    encoder, _ = generate.resolve_text_encoder(generator, args.text_features_encoder, args.clip)
+    results = generate.evaluate_generator(
+        generator,
+        tokenizer,
+        encoder,
+        load_evaluator(args.evaluator),
+        args.data,
+        args.split,
+        repeats=args.repeats,
+        seed=args.seed,
+        mm_samples=args.mm_samples,
+        batch_size=args.batch_size,
+        progress=True,
+    )
+    print(protocol.markdown_table(results, pred_name="Generated"))
+    if args.out is not None:
+        fileio.write_json(args.out, results)
+        print(f"wrote {args.out}")
     return 0

@@ -72,8 +72,10 @@ def evaluate(
     """Run the protocol; returns {'gt': {metric: summary}, 'pred': {...}, 'protocol': {...}}.
 
     `features`: clip id -> (T, D) unnormalised ground truth; `pred_features`: clip id (or item
-    name) -> (T, D) predictions (see TextMotionEvalSource for `pred_window`); `mm_samples`: item
-    name (or clip id) -> list of (T, D) samples for MultiModality. A summary is
+    name) -> (T, D) predictions (see TextMotionEvalSource for `pred_window`), or a function
+    (repeat, caption index of each item) -> such a mapping, called once per repeat (generators:
+    every repeat generates the test set anew from the captions that repeat draws);
+    `mm_samples`: item name (or clip id) -> list of (T, D) samples for MultiModality. A summary is
     {'mean', 'ci95', 'std', 'values'}.
     """
     from tqdm import tqdm
@@ -94,20 +96,28 @@ def evaluate(
     div_pairs = _diversity_pairs(n_used, diversity_pairs)
     for r in tqdm(range(repeats), desc="eval repeats", disable=not progress):
         key = rngs.stream_key(seed, "eval", r)
-        source = tm.TextMotionEvalSource(
-            items,
-            features,
-            evaluator.vocab,
-            evaluator.mean,
-            evaluator.std,
-            seed=seed,
-            repeat=r,
-            pred_features=pred_features,
-            pred_window=pred_window,
-            max_motion_length=evaluator.max_motion_length,
-            unit_length=unit,
-            max_text_len=evaluator.max_text_len,
-        )
+
+        def make_source(preds, r=r):
+            return tm.TextMotionEvalSource(
+                items,
+                features,
+                evaluator.vocab,
+                evaluator.mean,
+                evaluator.std,
+                seed=seed,
+                repeat=r,
+                pred_features=preds,
+                pred_window=pred_window,
+                max_motion_length=evaluator.max_motion_length,
+                unit_length=unit,
+                max_text_len=evaluator.max_text_len,
+            )
+
+        preds = pred_features
+        if callable(pred_features):  # generations made anew for this repeat's captions
+            probe = make_source(None)
+            preds = pred_features(r, [probe.draws(i)[0] for i in range(n)])
+        source = make_source(preds)
         order = np.asarray(jax.random.permutation(jax.random.fold_in(key, 0), n))[:n_used]
         text, gt, pred = _embed_repeat(
             evaluator, source, order, batch_size, pred_features is not None

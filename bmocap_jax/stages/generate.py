@@ -405,3 +405,81 @@ def generate(
     }
     fileio.write_json(out / SAMPLES_FILE, summary)  # written last: OUT without it is unfinished
     return summary
+
+
+# --------------------------------------------------------------------------------------------
+# The generation benchmark (T2M-GPT's protocol)
+
+
+def _generate_items(
+    generator, tokenizer, encoder, texts: list[str], key_seed: int
+) -> list[np.ndarray]:
+    """One categorical sample per text, decoded to unnormalised features cut to its length."""
+    feats = np.asarray(encoder.encode(texts), np.float32)
+    tokens, lengths, _ = sample_tokens(generator, feats, 1, key_seed, greedy=False)
+    motions, _, mask = decode_tokens(tokenizer, tokens, lengths)
+    return [m[: int(k.sum())] for m, k in zip(motions, mask)]
+
+
+def evaluate_generator(
+    generator: Generator,
+    tokenizer: Tokenizer,
+    encoder: TextEncoderLike,
+    evaluator,
+    data_root: str | Path,
+    split: str = "test",
+    *,
+    repeats: int = 20,
+    seed: int = 0,
+    mm_samples: int = 0,
+    batch_size: int = 32,
+    progress: bool = False,
+) -> dict:
+    """FID, R-precision top 1/2/3, MM-Dist, Diversity (and MultiModality with `mm_samples`) of
+    generations, with 95% intervals over `repeats`. Every repeat generates the test set anew
+    (categorical sampling, key from (seed, repeat)) from the captions that repeat draws, as
+    T2M-GPT's evaluation does; MultiModality uses `mm_samples` generations of each item's first
+    caption (T2M-GPT: 30 for every test text)."""
+    from bmocap_jax.data import text_motion as tm
+    from bmocap_jax.evaluation import protocol
+
+    check_tokenizer(generator, tokenizer)
+    loaded = layout.load_split(data_root, split, captions=True, min_frames=tokenizer.downsampling)
+    items = tm.build_eval_items(loaded.clips)
+    if len(items) < batch_size:
+        raise DataError(
+            f"{data_root} [{split}]: {len(items)} captioned clips with 40 <= frames < 200; "
+            f"the protocol needs at least one batch of {batch_size}"
+        )
+    features = {c.id: c.features for c in loaded.clips}
+
+    def generations(repeat: int, captions: list[int]) -> dict[str, np.ndarray]:
+        texts = [it.captions[c].text for it, c in zip(items, captions)]
+        key_seed = int(
+            jax.random.randint(jax.random.fold_in(jax.random.key(seed), repeat), (), 0, 2**31 - 1)
+        )
+        return dict(
+            zip(
+                [it.name for it in items],
+                _generate_items(generator, tokenizer, encoder, texts, key_seed),
+            )
+        )
+
+    mm = None
+    if mm_samples:
+        texts = [it.captions[0].text for it in items]
+        mm = {it.name: [] for it in items}
+        for s in range(mm_samples):
+            drawn = _generate_items(generator, tokenizer, encoder, texts, 10_000 + s)
+            for it, motion in zip(items, drawn):
+                mm[it.name].append(motion)
+    results = protocol.evaluate(
+        evaluator, items, features, generations, mm_samples=mm, repeats=repeats, seed=seed,
+        batch_size=batch_size, pred_window="full", progress=progress,
+    )
+    results["generator"] = {
+        "workdir": generator.meta.get("workdir") or generator.meta.get("path"),
+        "tokenizer_hash": generator.meta.get("tokenizer_hash"),
+        "split": split, "items": len(items), "mm_samples": mm_samples,
+    }
+    return results

@@ -77,3 +77,36 @@ def test_multimodality(setup):
     assert (
         sum(r.count("±") for r in rows) == 2 * 5 + 2
     )  # gt and pred for 5 metrics + pred FID and MM
+
+
+def test_predictions_made_per_repeat_from_the_drawn_captions(setup):
+    """A callable prediction is asked once per repeat with that repeat's caption draws; giving
+    back each item's own clip reproduces the fixed-prediction result exactly."""
+    evaluator, items, features = setup
+    calls = []
+
+    def per_repeat(repeat, captions):
+        source = tm.TextMotionEvalSource(
+            items,
+            features,
+            evaluator.vocab,
+            evaluator.mean,
+            evaluator.std,
+            seed=0,
+            repeat=repeat,
+            max_motion_length=evaluator.max_motion_length,
+            max_text_len=evaluator.max_text_len,
+        )
+        assert captions == [source.draws(i)[0] for i in range(len(items))]
+        calls.append(repeat)
+        return {it.name: features[it.clip_id][it.start : it.stop] for it in items}
+
+    fixed = {it.name: features[it.clip_id][it.start : it.stop] for it in items}
+    a = protocol.evaluate(
+        evaluator, items, features, pred_features=per_repeat, repeats=2, seed=0, pred_window="full"
+    )
+    b = protocol.evaluate(
+        evaluator, items, features, pred_features=fixed, repeats=2, seed=0, pred_window="full"
+    )
+    assert calls == [0, 1]
+    assert a["pred"] == b["pred"]

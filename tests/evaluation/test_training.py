@@ -107,19 +107,19 @@ def test_movement_step_trains_only_the_movement_networks():
 def test_match_step_freezes_the_movement_encoder_and_lowers_the_loss():
     state = training.init_state(SETTINGS, jax.random.key(2), VOCAB)
     step = jax.jit(partial(training.match_step, settings=SETTINGS))
-    forward = jax.jit(partial(training.match_forward, settings=SETTINGS))
+    forward = partial(training.match_forward, settings=SETTINGS)
     batch = _match_batch(np.random.default_rng(3))
-    loss0, (_, text_emb, motion_emb) = forward(state.params, batch, None)
+    _, (_, text_emb, motion_emb) = jax.eval_shape(forward, state.params, batch, None)
     assert text_emb.shape == motion_emb.shape == (4, MODEL.dim_coemb_hidden)
-    new = state
-    for _ in range(10):
+    new, first = step(state, batch, None)  # logs hold the loss before the update
+    for _ in range(9):
         new, logs = step(new, batch, None)
     assert (
         int(new.step) == 10
         and float(logs["grad_norm_text"]) > 0
         and float(logs["grad_norm_motion"]) > 0
     )
-    assert float(forward(new.params, batch, None)[0]) < float(loss0)
+    assert float(logs["loss"]) < float(first["loss"])
     jax.tree.map(
         np.testing.assert_array_equal,
         new.params["evaluator"]["movement_encoder"],
@@ -129,8 +129,8 @@ def test_match_step_freezes_the_movement_encoder_and_lowers_the_loss():
     assert np.any(
         np.asarray(new.params["word_embedding"]) != np.asarray(state.params["word_embedding"])
     )
-    # Fixed (GloVe) word vectors: no word_embedding param is needed or made.
+    # Fixed (GloVe) word vectors: no word_embedding param is needed or made (traced, not compiled).
     fixed = training.init_state(SETTINGS, jax.random.key(2), None)
     glove = jnp.asarray(np.random.default_rng(4).normal(size=(VOCAB, MODEL.dim_word)), jnp.float32)
-    out, _ = step(fixed, batch, glove)
+    out, _ = jax.eval_shape(step, fixed, batch, glove)
     assert "word_embedding" not in out.params

@@ -195,3 +195,48 @@ def test_cli(setup, tmp_path, capsys):
     assert cli_main(["generate", "--workdir", str(missing), *args[3:]]) == 2
     err = capsys.readouterr().err
     assert f"{missing}: does not exist" in err and "generator workdir" in err
+
+
+class StubEvaluator:
+    """Fixed random maps: a text is the mean of its words' vectors, a motion the mean of its
+    rows projected (enough to run the protocol without training an evaluator)."""
+
+    def __init__(self, vocab):
+        r = np.random.default_rng(0)
+        self.vocab, self.mean, self.std = vocab, None, None
+        self.max_text_len, self.max_motion_length = 20, 196
+        self.words = r.normal(size=(len(vocab.words), 16)).astype(np.float32)
+        self.proj = r.normal(size=(263, 16)).astype(np.float32)
+
+    def embed_text_ids(self, word_ids, pos_ids, sent_len):
+        return np.stack([self.words[w[: int(n)]].mean(0) for w, n in zip(word_ids, sent_len)])
+
+    def embed_motion_batch_normalized(self, motion, lengths):
+        return np.stack([m[: max(int(n), 1)].mean(0) @ self.proj for m, n in zip(motion, lengths)])
+
+
+def test_generation_benchmark_generates_anew_each_repeat(setup, monkeypatch):
+    from bmocap_jax.data import text_motion as tm
+
+    data = setup["root"] / "toy"
+    clips = layout.load_split(data, "all", captions=True).clips
+    evaluator = StubEvaluator(tm.build_vocabulary(c for clip in clips for c in clip.captions))
+    seeds = []
+    real = driver.sample_tokens
+
+    def spy(generator, feats, n, seed, greedy):
+        seeds.append((len(feats), seed, greedy))
+        return real(generator, feats, n, seed, greedy)
+
+    monkeypatch.setattr(driver, "sample_tokens", spy)
+    args = (setup["generator"], setup["tokenizer"], setup["encoder"], evaluator, data, "all")
+    res = driver.evaluate_generator(*args, repeats=2, seed=0, mm_samples=10, batch_size=8)
+    items = res["protocol"]["items"]
+    # 10 MultiModality draws, then one categorical draw of every item per repeat, each with its
+    # own key
+    assert [s[0] for s in seeds] == [items] * 12 and not any(s[2] for s in seeds)
+    assert len({s[1] for s in seeds}) == 12
+    wanted = {"fid", "r_precision_top1", "r_precision_top3", "mm_dist", "diversity"}
+    wanted.add("multimodality")
+    assert wanted <= set(res["pred"])
+    assert len(res["pred"]["fid"]["values"]) == 2 and res["generator"]["items"] == items

@@ -49,17 +49,16 @@ def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("gen")
     data = root / "toy"
     toy.write_toy_dataset(data, clips=24, seed=0, progress=False)
-    folders = {}
-    for name, k in (("k32", 32), ("k48", 48)):
-        work = root / f"tok_{name}"
-        tok.train(
-            tc.get_config("cpu_small", TOKENIZER + [f"model.num_codes={k}"]),
-            work,
-            data,
-            progress=False,
-        )
-        folders[name] = root / f"tokens_{name}"
-        tok.tokenize_dataset(tok.load_tokenizer(work), data, folders[name], progress=False)
+    work = root / "tok_k32"
+    cfg_k32 = tc.get_config("cpu_small", TOKENIZER + ["model.num_codes=32"])
+    tok.train(cfg_k32, work, data, progress=False)
+    folders = {"k32": root / "tokens_k32", "k48": root / "tokens_k48"}
+    tok.tokenize_dataset(tok.load_tokenizer(work), data, folders["k32"], progress=False)
+    # the same codes as if from a 48-code tokenizer (another hash): what the generator stage sees
+    shutil.copytree(folders["k32"], folders["k48"])
+    index = json.loads((folders["k48"] / "tokens.json").read_text())
+    index.update(num_codes=48, tokenizer_hash="4" * 64)
+    (folders["k48"] / "tokens.json").write_text(json.dumps(index))
     feats = root / "text"
     text_features.write_text_features(data, feats, HashedTextEncoder(), progress=False)
     return {"root": root, "data": data, "tokens": folders, "features": feats}
