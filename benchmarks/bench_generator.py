@@ -19,8 +19,8 @@ cached (key/value) sampler vs a naive sampler that recomputes the whole prefix a
    generator.gpt.logits on all tokens so far (one compile per prefix length; compiled in a
    warm-up run that is not timed). Both must pick the same tokens.
 
-Prints the machine and one Markdown table. Runtime with the defaults: about 4 minutes on 2 cores
-(--quick: tiny sizes, seconds).
+Prints the machine and one Markdown table. Runtime with the defaults: about 2.5 minutes on a quiet
+2-core machine, 4 when other work shares it (--quick: tiny sizes, 40 s, mostly compiles).
 """
 
 from __future__ import annotations
@@ -146,8 +146,14 @@ def worker_jax(args) -> dict:
         losses.append(float(jax.block_until_ready(metrics["loss"])))
 
     first, med = _timed_steps(run_step, args.iters, args.warmup)
-    return {"first_s": first, "step_s": med, "params": n_params, "loss0": losses[0],
-            "device": str(jax.devices()[0]), "peak_rss_mb": peak_rss_mb()}
+    return {
+        "first_s": first,
+        "step_s": med,
+        "params": n_params,
+        "loss0": losses[0],
+        "device": str(jax.devices()[0]),
+        "peak_rss_mb": peak_rss_mb(),
+    }
 
 
 def worker_torch(args) -> dict:
@@ -161,13 +167,19 @@ def worker_torch(args) -> dict:
     torch.manual_seed(0)
     s = train_sizes(args)
     model = ref.Text2MotionTransformer(
-        num_codes=s["num_codes"], embed_dim=s["embed_dim"], clip_dim=s["clip_dim"],
-        block_size=s["block_size"], num_layers=s["num_layers"], n_head=s["n_head"],
-        dropout=s["dropout"], fc_rate=s["fc_rate"],
+        num_codes=s["num_codes"],
+        embed_dim=s["embed_dim"],
+        clip_dim=s["clip_dim"],
+        block_size=s["block_size"],
+        num_layers=s["num_layers"],
+        n_head=s["n_head"],
+        dropout=s["dropout"],
+        fc_rate=s["fc_rate"],
     )
     o = gc.PAPER.optim
-    opt = torch.optim.AdamW(model.parameters(), lr=o.lr, betas=(o.b1, o.b2),
-                            weight_decay=o.weight_decay)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=o.lr, betas=(o.b1, o.b2), weight_decay=o.weight_decay
+    )
     b = {k: torch.from_numpy(v) for k, v in random_batch(s, args.batch).items()}
     tokens, length, clip = b["tokens"].long(), b["length"].long(), b["text_feature"]
     k, pkeep = s["num_codes"], gc.PAPER.data.pkeep
@@ -190,8 +202,14 @@ def worker_torch(args) -> dict:
 
     first, med = _timed_steps(run_step, args.iters, args.warmup)
     n_params = sum(p.numel() for p in model.parameters())
-    return {"first_s": first, "step_s": med, "params": n_params, "loss0": losses[0],
-            "threads": torch.get_num_threads(), "peak_rss_mb": peak_rss_mb()}
+    return {
+        "first_s": first,
+        "step_s": med,
+        "params": n_params,
+        "loss0": losses[0],
+        "threads": torch.get_num_threads(),
+        "peak_rss_mb": peak_rss_mb(),
+    }
 
 
 def worker_sample(args) -> dict:
@@ -203,8 +221,12 @@ def worker_sample(args) -> dict:
 
     from bmocap_jax.generator import gpt, sampling
 
-    sizes = {"num_codes": args.sample_codes, "embed_dim": args.sample_embed,
-             "num_layers": args.sample_layers, "n_head": args.sample_heads}
+    sizes = {
+        "num_codes": args.sample_codes,
+        "embed_dim": args.sample_embed,
+        "num_layers": args.sample_layers,
+        "n_head": args.sample_heads,
+    }
     if args.quick:
         sizes.update(QUICK_SAMPLE)
     n, b = args.sample_tokens, args.sample_batch
@@ -223,9 +245,14 @@ def worker_sample(args) -> dict:
             return logits.at[:, end].set(-jnp.inf), cache
 
         return sampling.sample(
-            step, gpt.init_cache(model, clip.shape[0]), clip.shape[0],
-            max_tokens=model.block_size - 1, end_token=end, pad_token=end + 1,
-            greedy=True, empty="keep",
+            step,
+            gpt.init_cache(model, clip.shape[0]),
+            clip.shape[0],
+            max_tokens=model.block_size - 1,
+            end_token=end,
+            pad_token=end + 1,
+            greedy=True,
+            empty="keep",
         )
 
     def naive(params, clip, model):
@@ -249,10 +276,15 @@ def worker_sample(args) -> dict:
     tok_c, len_c = (np.asarray(x) for x in out["cached"])
     tok_n = np.asarray(out["naive"])
     return {
-        "cached_s": t_c, "naive_s": t_n, "cached_first_s": first_c, "naive_first_s": first_n,
-        "same": bool(np.array_equal(tok_c, tok_n)), "full_length": bool(np.all(len_c == n)),
+        "cached_s": t_c,
+        "naive_s": t_n,
+        "cached_first_s": first_c,
+        "naive_first_s": first_n,
+        "same": bool(np.array_equal(tok_c, tok_n)),
+        "full_length": bool(np.all(len_c == n)),
         "match_share": float(np.mean(tok_c == tok_n)),
-        "params": sum(x.size for x in jax.tree.leaves(params)), "sizes": sizes,
+        "params": sum(x.size for x in jax.tree.leaves(params)),
+        "sizes": sizes,
         "peak_rss_mb": peak_rss_mb(),
     }
 
@@ -263,8 +295,9 @@ WORKERS = {"jax": worker_jax, "torch": worker_torch, "sample": worker_sample}
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iters", type=int, default=3, help="timed train steps per framework")
-    parser.add_argument("--warmup", type=int, default=0,
-                        help="untimed steps after the first (which is never timed)")
+    parser.add_argument(
+        "--warmup", type=int, default=0, help="untimed steps after the first (which is never timed)"
+    )
     parser.add_argument("--batch", type=int, default=8, help="train batch (x 51 tokens)")
     parser.add_argument("--sample-batch", type=int, default=16)
     parser.add_argument("--sample-tokens", type=int, default=50)
@@ -318,24 +351,61 @@ def main() -> None:
     )
     rate = lambda sec: nb / sec  # noqa: E731
     rows = [
-        ("train step, median s (JAX vs PyTorch)", f"{j['step_s']:.3f}", f"{t['step_s']:.3f}",
-         f"{t['step_s'] / j['step_s']:.2f}x"),
-        ("train step, first call s (JAX incl. compile vs PyTorch)", f"{j['first_s']:.2f}",
-         f"{t['first_s']:.2f}", ""),
-        ("train, achieved GFLOP/s (matmuls; JAX vs PyTorch)",
-         f"{flops / j['step_s'] / 1e9:.0f}", f"{flops / t['step_s'] / 1e9:.0f}", ""),
-        ("train, peak memory MB (max RSS; JAX vs PyTorch)", f"{j['peak_rss_mb']:,.0f}",
-         f"{t['peak_rss_mb']:,.0f}", f"{t['peak_rss_mb'] / j['peak_rss_mb']:.2f}x"),
-        ("sampling, sequences/s (cached KV vs naive recompute)", f"{rate(smp['cached_s']):,.2f}",
-         f"{rate(smp['naive_s']):,.2f}", f"{smp['naive_s'] / smp['cached_s']:.1f}x"),
-        ("sampling, tokens/s (cached KV vs naive recompute)",
-         f"{nb * nt / smp['cached_s']:,.0f}", f"{nb * nt / smp['naive_s']:,.0f}", ""),
-        ("sampling, first call s (incl. compile; cached vs naive)",
-         f"{smp['cached_first_s']:.2f}", f"{smp['naive_first_s']:.2f}", ""),
+        (
+            "train step, median s (JAX vs PyTorch)",
+            f"{j['step_s']:.3f}",
+            f"{t['step_s']:.3f}",
+            f"{t['step_s'] / j['step_s']:.2f}x",
+        ),
+        (
+            "train step, first call s (JAX incl. compile vs PyTorch)",
+            f"{j['first_s']:.2f}",
+            f"{t['first_s']:.2f}",
+            "",
+        ),
+        (
+            "train, achieved GFLOP/s (matmuls; JAX vs PyTorch)",
+            f"{flops / j['step_s'] / 1e9:.0f}",
+            f"{flops / t['step_s'] / 1e9:.0f}",
+            "",
+        ),
+        (
+            "train, peak memory MB (max RSS; JAX vs PyTorch)",
+            f"{j['peak_rss_mb']:,.0f}",
+            f"{t['peak_rss_mb']:,.0f}",
+            f"{t['peak_rss_mb'] / j['peak_rss_mb']:.2f}x",
+        ),
+        (
+            "sampling, sequences/s (cached KV vs naive recompute)",
+            f"{rate(smp['cached_s']):,.2f}",
+            f"{rate(smp['naive_s']):,.2f}",
+            f"{smp['naive_s'] / smp['cached_s']:.1f}x",
+        ),
+        (
+            "sampling, tokens/s (cached KV vs naive recompute)",
+            f"{nb * nt / smp['cached_s']:,.0f}",
+            f"{nb * nt / smp['naive_s']:,.0f}",
+            "",
+        ),
+        (
+            "sampling, first call s (incl. compile; cached vs naive)",
+            f"{smp['cached_first_s']:.2f}",
+            f"{smp['naive_first_s']:.2f}",
+            "",
+        ),
     ]
     print()
-    print(table(rows, ("figure (ours vs baseline)", "ours", "baseline",
-                       "ratio (baseline / ours; >1: ours faster or smaller)")))
+    print(
+        table(
+            rows,
+            (
+                "figure (ours vs baseline)",
+                "ours",
+                "baseline",
+                "ratio (baseline / ours; >1: ours faster or smaller)",
+            ),
+        )
+    )
     print()
     print(
         f"same tokens: {'yes' if smp['same'] else 'no'}"
