@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from bmocap_jax.cli.arguments import check_resume
 from bmocap_jax.configs import generator as generator_config
 from bmocap_jax.data import text_tokens
 from bmocap_jax.errors import ConfigError
@@ -91,15 +92,7 @@ def resolve_config(args: argparse.Namespace) -> generator_config.GeneratorConfig
 
 def run_train(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
-    ckpts = args.workdir / driver.CHECKPOINTS
-    has_run = ckpts.is_dir() and any(ckpts.iterdir())
-    if has_run and not args.resume:
-        raise ConfigError(
-            f"{args.workdir} already holds a run; pass --resume to continue it "
-            "or choose another --workdir"
-        )
-    if args.resume and not has_run:
-        raise ConfigError(f"--resume: {args.workdir} holds no checkpoint to continue")
+    check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
     out = driver.train(cfg, args.workdir, args.tokens, args.text_features, init_from=args.init)
     last = out["last"]
     print(

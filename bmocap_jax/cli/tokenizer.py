@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 from bmocap_jax import fileio
+from bmocap_jax.cli.arguments import check_resume
 from bmocap_jax.configs import tokenizer as tokenizer_config
-from bmocap_jax.errors import ConfigError
 from bmocap_jax.stages import tokenizer as driver
 
 
@@ -102,16 +102,7 @@ def run_train(args: argparse.Namespace) -> int:
         if args.ratio is None:  # the preset asks for synthetic data but none was given: real only
             cfg = tokenizer_config.apply_overrides(cfg, ["data.ratio=1:0"])
             print("no --synthetic data given: training on real data only (ratio 1:0)")
-    has_run = (args.workdir / driver.CHECKPOINTS).is_dir() and any(
-        (args.workdir / driver.CHECKPOINTS).iterdir()
-    )
-    if has_run and not args.resume:
-        raise ConfigError(
-            f"{args.workdir} already holds a run; "
-            "pass --resume to continue it or choose another --workdir"
-        )
-    if args.resume and not has_run:
-        raise ConfigError(f"--resume: {args.workdir} holds no checkpoint to continue")
+    check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
     out = driver.train(cfg, args.workdir, args.data, args.synthetic, init_from=args.init_from)
     last = out["last"]
     print(

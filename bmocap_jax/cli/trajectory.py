@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from bmocap_jax import fileio
+from bmocap_jax.cli.arguments import check_resume
 from bmocap_jax.configs import trajectory as trajectory_config
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.stages import trajectory as driver
@@ -89,15 +90,7 @@ def resolve_config(args: argparse.Namespace) -> trajectory_config.TrajectoryConf
 
 def run_train(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
-    ckpts = args.workdir / driver.CHECKPOINTS
-    has_run = ckpts.is_dir() and any(ckpts.iterdir())
-    if has_run and not args.resume:
-        raise ConfigError(
-            f"{args.workdir} already holds a run; "
-            "pass --resume to continue it or choose another --workdir"
-        )
-    if args.resume and not has_run:
-        raise ConfigError(f"--resume: {args.workdir} holds no checkpoint to continue")
+    check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
     data = args.data if args.data is not None else driver.embedded_data(args.workdir)
     out = driver.train(cfg, args.workdir, data)
     last = out["last"]

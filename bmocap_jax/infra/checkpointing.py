@@ -84,3 +84,20 @@ class Checkpointer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def open_trained(
+    workdir: str | Path, what: str, command: str, folder: str = "checkpoints"
+) -> Checkpointer:
+    """The Checkpointer of a training workdir that holds at least one checkpoint; DataError
+    naming the workdir, what it should hold and the command that makes it, otherwise."""
+    directory = Path(workdir) / folder
+    if not directory.is_dir():
+        raise DataError(
+            f"{workdir}: no {what} checkpoints (expected {directory}); train with '{command}'"
+        )
+    ckpt = Checkpointer(directory)
+    if ckpt.latest_step() is None:
+        ckpt.close()
+        raise DataError(f"{directory}: no checkpoint saved yet; train with '{command}'")
+    return ckpt

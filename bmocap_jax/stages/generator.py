@@ -129,13 +129,10 @@ def _load_pretrained(path: Path, cfg: GeneratorConfig, tokenizer_hash: str) -> t
 
 def load_generator(workdir: str | Path, step: int | None = None) -> Generator:
     """The generator of a training workdir (latest checkpoint by default)."""
-    ckpt_dir = Path(workdir) / CHECKPOINTS
-    if not ckpt_dir.is_dir():
-        raise DataError(
-            f"{workdir}: no generator checkpoints (expected {ckpt_dir}); train with "
-            "'bmocap generator train'"
-        )
-    with checkpointing.Checkpointer(ckpt_dir) as ckpt:
+    trained = checkpointing.open_trained(
+        workdir, "generator", "bmocap generator train", CHECKPOINTS
+    )
+    with trained as ckpt:
         saved = ckpt.read_config(step)
         cfg = config_from_dict(saved["generator"])
         state, _, _ = ckpt.restore(_abstract_state(cfg, sharding.make_mesh(1)), step)

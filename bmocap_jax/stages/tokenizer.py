@@ -106,13 +106,10 @@ def _abstract_tree(cfg: TokenizerConfig, mesh) -> dict:
 
 def load_tokenizer(workdir: str | Path, step: int | None = None) -> Tokenizer:
     """The tokenizer of a training workdir (latest checkpoint by default)."""
-    ckpt_dir = Path(workdir) / CHECKPOINTS
-    if not ckpt_dir.is_dir():
-        raise DataError(
-            f"{workdir}: no tokenizer checkpoints (expected {ckpt_dir}); "
-            "train with 'bmocap tokenizer train'"
-        )
-    with checkpointing.Checkpointer(ckpt_dir) as ckpt:
+    trained = checkpointing.open_trained(
+        workdir, "tokenizer", "bmocap tokenizer train", CHECKPOINTS
+    )
+    with trained as ckpt:
         cfg = config_from_dict(ckpt.read_config(step))
         tree, _, _ = ckpt.restore(_abstract_tree(cfg, sharding.make_mesh(1)), step)
     state: TrainState = tree["train_state"]

@@ -95,18 +95,12 @@ def _abstract_tree(cfg: TrajectoryConfig, mesh) -> dict:
     return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
 
 
-
 def load_trajectory_model(workdir: str | Path, step: int | None = None) -> TrajectoryModel:
     """The model of a training workdir (latest checkpoint by default)."""
-    ckpt_dir = Path(workdir) / CHECKPOINTS
-    if not ckpt_dir.is_dir():
-        raise DataError(
-            f"{workdir}: no trajectory checkpoints (expected {ckpt_dir}); "
-            "train with 'bmocap trajectory train'"
-        )
-    with checkpointing.Checkpointer(ckpt_dir) as ckpt:
-        if ckpt.latest_step() is None:
-            raise DataError(f"{ckpt_dir}: no checkpoint saved yet")
+    trained = checkpointing.open_trained(
+        workdir, "trajectory", "bmocap trajectory train", CHECKPOINTS
+    )
+    with trained as ckpt:
         cfg = config_from_dict(ckpt.read_config(step))
         tree, _, _ = ckpt.restore(_abstract_tree(cfg, sharding.make_mesh(1)), step)
     return TrajectoryModel(
@@ -116,7 +110,6 @@ def load_trajectory_model(workdir: str | Path, step: int | None = None) -> Traje
 
 # --------------------------------------------------------------------------------------------
 # Training
-
 
 
 @lru_cache(maxsize=4)
