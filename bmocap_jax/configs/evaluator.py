@@ -1,17 +1,5 @@
-"""Configuration of the text-motion evaluator (model sizes, training recipe) with presets.
-
-`paper` is the official evaluator of Guo et al. (text-to-motion, `text_mot_match`), as used by
-T2M-GPT and the paper: GloVe word vectors (300-d) + 15 POS classes, text BiGRU 512, movement
-encoder 512 -> 512, motion BiGRU 1024, co-embedding 512, unit length 4, Adam 1e-4, contrastive
-margin 10, gradient norm clipped to 0.5 per encoder, batch 8 (the README's training command; the
-option default is 32); movement auto-encoder on 24-frame windows, batch 128, Adam 1e-4. The
-reference counts epochs (270 auto-encoder, 300 co-embedding) and keeps the lowest-validation-loss
-checkpoint; the step counts here are round numbers, not epoch-matched, and the final weights are
-exported (the validation curve is in log.jsonl). `cpu_small` keeps the recipe with small widths,
-batch 32 and a learned vocabulary, so an evaluator trains in minutes on a laptop CPU.
-
-Overrides use dotted keys: `apply_overrides(cfg, ["model.dim_text_hidden=64", "steps=200"])`.
-"""
+"""Configuration of the text-motion evaluator (model sizes, training recipe) with the `paper`
+and `cpu_small` presets (docs/evaluation.md#the-evaluator-configuration-configsevaluatorpy)."""
 
 from __future__ import annotations
 

@@ -1,16 +1,6 @@
-"""Reading and writing the HumanML3D dataset layout.
-
-A dataset root holds::
-
-    new_joints/ID.npy        (T, 22, 3) float32 joint positions, metres, Y up
-    new_joint_vecs/ID.npy    (T, 263) features (float32; float64 files are accepted)
-    texts/ID.txt             one caption per line: caption#word/POS tokens#start_s#end_s
-    train.txt val.txt test.txt train_val.txt all.txt ...   one ID per line
-    Mean.npy Std.npy         (263,) normalisation statistics
-    groups.csv               optional "id,group" lines (motion families, Motion-X subsets)
-
-Loading never stops at the first bad clip: every missing or broken clip is reported with its ID
-and the reason, and the caller decides what to do. All writers are atomic.
+"""Reading and writing the HumanML3D dataset layout; every missing or broken clip is reported
+with its ID and reason, and all writers are atomic.
+See docs/data_io.md#the-humanml3d-dataset-layout-datahumanml3dpy.
 """
 
 from __future__ import annotations

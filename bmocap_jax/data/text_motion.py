@@ -1,27 +1,6 @@
-"""The text side of the text-motion evaluator and the evaluation items of the HumanML3D protocol.
-
-Text. HumanML3D caption tokens are "word/POS" (spaCy, lemmatised). The evaluator reads, per
-caption, at most `max_text_len` = 20 tokens wrapped as ``sos/OTHER ... eos/OTHER`` and padded with
-``unk/OTHER`` to 22 positions; `sent_len` counts sos through eos. Each position gives a word
-vector and a one-hot over the 15 classes of `POS_CLASSES` (in the official index order). A word in
-one of the `VIP_WORDS` lists takes that list's class instead of its spaCy POS; a POS outside the
-15 classes (CCONJ, PROPN, ...) counts as OTHER; a word outside the vocabulary becomes ``unk`` with
-class OTHER (its spaCy POS is ignored), as the official WordVectorizer does.
-
-Word vectors come either from the official GloVe files (``glove/our_vab_data.npy``,
-``our_vab_words.pkl``, ``our_vab_idx.pkl``; `load_glove`, never downloaded) or, offline, from a
-vocabulary built from a dataset's captions (`build_vocabulary`) whose embedding is trained with
-the evaluator.
-
-Motion. `build_eval_items` applies the evaluation dataset's rules: a clip is used only when it
-has 40 <= frames < 200; its whole-clip captions (start = end = 0) form one item; every
-time-tagged caption forms its own item over feature rows [int(start*20), int(end*20)), kept under
-the same 40..200 rule (named ``ID@k``, k the caption line). `TextMotionEvalSource` is a grain-
-compatible random-access source: item i of repeat r with seed s draws, from
-``numpy.random.default_rng([s, r, i])`` only, a random caption, a length rounded to a multiple of
-4 (floor with probability 2/3, else one unit less) and a random-offset crop, normalises with the
-evaluator's statistics and zero-pads (in normalised space) to 196 frames.
-"""
+"""The text side of the text-motion evaluator (caption tokens, vocabularies, GloVe) and the
+evaluation items and seeded source of the HumanML3D protocol
+(docs/evaluation.md#text-inputs-and-evaluation-items-datatext_motionpy)."""
 
 from __future__ import annotations
 

@@ -40,3 +40,16 @@ def put_batch(batch, mesh: Mesh):
 def put_replicated(tree, mesh: Mesh):
     sharding = replicated(mesh)
     return jax.tree.map(lambda x: jax.device_put(x, sharding), tree)
+
+
+def jit_train_step(step_fn, mesh: Mesh, replicated_args: int = 0):
+    """`step_fn(state, batch, *extra)` jitted for data parallelism over `mesh`: state (donated)
+    and the `replicated_args` extra arguments replicated, the batch split on its leading axis;
+    the new state and the metrics come back replicated."""
+    repl = replicated(mesh)
+    return jax.jit(
+        step_fn,
+        in_shardings=(repl, batch_sharded(mesh, mesh.axis_names[0])) + (repl,) * replicated_args,
+        out_shardings=(repl, repl),
+        donate_argnums=0,
+    )

@@ -469,15 +469,15 @@ def _vq_param_shapes(model, cfg: ModelConfig) -> dict:
     return jax.eval_shape(lambda: model.init({"params": jax.random.key(0)}, x))["params"]
 
 
-def _flat_shapes(tree: dict) -> dict[str, tuple[int, ...]]:
+def flat_shapes(tree: dict) -> dict[str, tuple[int, ...]]:
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
     return {"/".join(str(k.key) for k in path): tuple(v.shape) for path, v in leaves}
 
 
 def _check_tree(params: dict, abstract: dict, where: Path) -> None:
     """The stored tensors name and shape exactly the model's params (else list what differs)."""
-    got = {k: np.broadcast_to(np.float32(0), s) for k, s in _flat_shapes(params).items()}
-    check_state_dict(got, _flat_shapes(abstract), str(where))
+    got = {k: np.broadcast_to(np.float32(0), s) for k, s in flat_shapes(params).items()}
+    check_state_dict(got, flat_shapes(abstract), str(where))
 
 
 def _normalizer_from_meta(meta_dir: Path, dim: int) -> Normalizer:

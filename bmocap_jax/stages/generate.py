@@ -1,13 +1,6 @@
 """Generate stage: prompts -> text features -> tokens -> features -> joints, written per sample as
-HumanML3D features and joints, a BVH and a GIF, with OUT/samples.json (docs/generator.md,
-"Generating").
-
-Every prompt x sample goes through ONE batched, jitted `Generator.sample` call, then one batched
-`Tokenizer.decode_samples_normalized` and one codec decode with the frame mask. Rows are laid out
-sample-major (row = sample * prompts + prompt) and the categorical draws are element (row, code)
-of one counter-based draw per step (`generator.sampling.pick` folds the step into the key;
-partitionable threefry hashes (key, element index)), so sample i of a prompt draws the same
-numbers whatever `n` is.
+HumanML3D features and joints, a BVH and a GIF, with OUT/samples.json; and the generation
+benchmark (docs/generator.md, "Generating").
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ from bmocap_jax.generator.inference import Generator
 from bmocap_jax.infra import checkpointing, loop, sharding
 from bmocap_jax.infra.logging import truncate_jsonl, write_run_metadata
 from bmocap_jax.infra.state import TrainState
+from bmocap_jax.interop import t2mgpt
 from bmocap_jax.stages.text_features import load_text_features
 
 CHECKPOINTS = "checkpoints"
@@ -58,20 +59,15 @@ def training_batches(tokens: Path, text_features: Path, cfg: GeneratorConfig):
 @lru_cache(maxsize=4)
 def _jitted_step(model_cfg, optim_cfg, pkeep: float, seed: int, n_dev: int):
     """The jitted, sharded train step, cached on the frozen configs it depends on."""
-    mesh = sharding.make_mesh(n_dev)
-    return jax.jit(
-        partial(
-            gsteps.train_step,
-            model=gsteps.build_model(model_cfg),
-            tx=gsteps.make_optimizer(optim_cfg),
-            seed=seed,
-            pkeep=pkeep,
-            schedule=gsteps.learning_rate_schedule(optim_cfg),
-        ),
-        in_shardings=(sharding.replicated(mesh), sharding.batch_sharded(mesh)),
-        out_shardings=(sharding.replicated(mesh),) * 2,
-        donate_argnums=0,
+    step = partial(
+        gsteps.train_step,
+        model=gsteps.build_model(model_cfg),
+        tx=gsteps.make_optimizer(optim_cfg),
+        seed=seed,
+        pkeep=pkeep,
+        schedule=gsteps.learning_rate_schedule(optim_cfg),
     )
+    return sharding.jit_train_step(step, sharding.make_mesh(n_dev))
 
 
 def _abstract_state(cfg: GeneratorConfig, mesh) -> TrainState:
@@ -80,23 +76,18 @@ def _abstract_state(cfg: GeneratorConfig, mesh) -> TrainState:
     return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
 
 
-def _flat_shapes(tree) -> dict[str, tuple[int, ...]]:
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return {"/".join(str(k.key) for k in path): tuple(v.shape) for path, v in leaves}
-
-
 def pretrained_params(
     source: Generator, cfg: GeneratorConfig, same_tokens: bool, where: str
 ) -> tuple[dict, str]:
     """The pretrained params fitted to this run's model: every tensor but the token rows must
     match exactly; the token rows follow `cfg.init.token_rows` unless the tokens are the very
     ones the pretrained model was trained on (then everything loads strictly)."""
-    want = _flat_shapes(
+    want = t2mgpt.flat_shapes(
         gsteps.init_state(
             gsteps.build_model(cfg.model), gsteps.make_optimizer(cfg.optim), cfg.run.seed
         ).params
     )
-    have = _flat_shapes(source.params)
+    have = t2mgpt.flat_shapes(source.params)
     rows = {"trans_base/tok_emb/embedding", "trans_head/head/kernel"}
     wrong = sorted(k for k in set(want) | set(have) if k not in rows and want.get(k) != have.get(k))
     if wrong:
@@ -116,8 +107,6 @@ def pretrained_params(
 
 
 def _load_pretrained(path: Path, cfg: GeneratorConfig, tokenizer_hash: str) -> tuple[dict, str]:
-    from bmocap_jax.interop import t2mgpt
-
     if (path / CHECKPOINTS).is_dir():
         source = load_generator(path)
         same = source.meta.get("tokenizer_hash") == tokenizer_hash

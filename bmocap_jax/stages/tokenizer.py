@@ -152,20 +152,15 @@ def _init_from(
 def _jitted_step(model_cfg, quantizer_cfg, loss_cfg, optim_cfg, seed: int, n_dev: int):
     """The jitted, sharded train step, cached on the frozen configs it depends on: training the
     same model again in one process (resume, the demo, sweeps) compiles once."""
-    mesh = sharding.make_mesh(n_dev)
-    return jax.jit(
-        partial(
-            steps.train_step,
-            model=steps.build_model(model_cfg, quantizer_cfg),
-            tx=steps.make_optimizer(optim_cfg),
-            loss=loss_cfg,
-            seed=seed,
-            schedule=steps.learning_rate_schedule(optim_cfg),
-        ),
-        in_shardings=(sharding.replicated(mesh), sharding.batch_sharded(mesh)),
-        out_shardings=(sharding.replicated(mesh),) * 2,
-        donate_argnums=0,
+    step = partial(
+        steps.train_step,
+        model=steps.build_model(model_cfg, quantizer_cfg),
+        tx=steps.make_optimizer(optim_cfg),
+        loss=loss_cfg,
+        seed=seed,
+        schedule=steps.learning_rate_schedule(optim_cfg),
     )
+    return sharding.jit_train_step(step, sharding.make_mesh(n_dev))
 
 
 def train(

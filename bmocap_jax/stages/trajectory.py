@@ -116,23 +116,17 @@ def load_trajectory_model(workdir: str | Path, step: int | None = None) -> Traje
 def _jitted_step(model_cfg, loss_cfg, optim_cfg, total_steps: int, seed: int, n_dev: int):
     """The jitted, sharded train step, cached on the frozen configs it depends on (resuming in
     one process, as the tests do, compiles once)."""
-    mesh = sharding.make_mesh(n_dev)
-    repl, batch_sh = sharding.replicated(mesh), sharding.batch_sharded(mesh)
-    return jax.jit(
-        partial(
-            steps.train_step,
-            model=traj.build_model(model_cfg),
-            tx=steps.make_optimizer(optim_cfg, total_steps),
-            loss=loss_cfg,
-            seed=seed,
-            schedule=steps.learning_rate_schedule(optim_cfg, total_steps),
-            relative_velocity=model_cfg.relative_velocity,
-            dropped=tuple(model_cfg.dropped_inputs),
-        ),
-        in_shardings=(repl, batch_sh, repl),
-        out_shardings=(repl, repl),
-        donate_argnums=0,
+    step = partial(
+        steps.train_step,
+        model=traj.build_model(model_cfg),
+        tx=steps.make_optimizer(optim_cfg, total_steps),
+        loss=loss_cfg,
+        seed=seed,
+        schedule=steps.learning_rate_schedule(optim_cfg, total_steps),
+        relative_velocity=model_cfg.relative_velocity,
+        dropped=tuple(model_cfg.dropped_inputs),
     )
+    return sharding.jit_train_step(step, sharding.make_mesh(n_dev), replicated_args=1)  # normalizer
 
 
 def train(
