@@ -43,3 +43,74 @@ def check_resume(workdir: Path, resume: bool, checkpoints: str = "checkpoints") 
         )
     if resume and not has_run:
         raise ConfigError(f"--resume: {workdir} holds no checkpoint to continue")
+
+
+def add_generation_arguments(parser: argparse.ArgumentParser, samples: bool = True) -> None:
+    """The generator, its tokenizer and text encoder, and (with `samples`) how many samples and
+    how they are drawn: for `generate` and `continue`."""
+    from bmocap_jax.stages import generate
+
+    parser.add_argument(
+        "--workdir",
+        type=Path,
+        required=True,
+        help="a generator workdir, T2M-GPT's net_best_fid.pth or a converted T2M-GPT folder",
+    )
+    parser.add_argument(
+        "--tokenizer",
+        type=Path,
+        required=True,
+        help="the tokenizer workdir the generator's tokens came from, or T2M-GPT's VQ-VAE "
+        "(.pth or converted folder)",
+    )
+    parser.add_argument(
+        "--text-features-encoder",
+        dest="encoder",
+        choices=generate.ENCODER_KINDS,
+        default=None,
+        help="the text encoder (default: the one the generator workdir was trained with)",
+    )
+    parser.add_argument(
+        "--clip",
+        type=Path,
+        default=None,
+        help="CLIP ViT-B/32 weights (ViT-B-32.pt or an open_clip state_dict) for CLIP features",
+    )
+    parser.add_argument(
+        "--meta",
+        type=Path,
+        default=None,
+        help="T2M-GPT's meta folder (mean.npy, std.npy) for a T2M-GPT tokenizer without stats",
+    )
+    parser.add_argument(
+        "--n-head", type=int, default=None, help="heads of a T2M-GPT .pth (default embed/64)"
+    )
+    if samples:
+        parser.add_argument("--n", type=int, default=1, help="samples per prompt (default 1)")
+        how = parser.add_mutually_exclusive_group()
+        how.add_argument(
+            "--seed", type=int, default=0, help="seed of the categorical draws (default 0)"
+        )
+        how.add_argument(
+            "--greedy", action="store_true", help="argmax instead of sampling (deterministic)"
+        )
+
+
+def add_sample_file_arguments(parser: argparse.ArgumentParser) -> None:
+    """What is written beside each sample's features and joints."""
+    parser.add_argument("--no-bvh", action="store_true", help="write no BVH files")
+    parser.add_argument("--no-gif", action="store_true", help="write no GIFs")
+    parser.add_argument("--gif-stride", type=int, default=1, help="keep every n-th frame in GIFs")
+    parser.add_argument("--overwrite", action="store_true", help="write into an OUT with samples")
+
+
+def generation_models(args: argparse.Namespace):
+    """(generator, tokenizer, text encoder, encoder info) from `add_generation_arguments`' flags,
+    every pairing checked."""
+    from bmocap_jax.stages import generate
+
+    generator = generate.load_generator_source(args.workdir, n_head=args.n_head)
+    tokenizer = generate.load_tokenizer_source(args.tokenizer, meta=args.meta)
+    generate.check_tokenizer(generator, tokenizer)
+    encoder, info = generate.resolve_text_encoder(generator, args.encoder, args.clip)
+    return generator, tokenizer, encoder, info

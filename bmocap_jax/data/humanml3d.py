@@ -161,7 +161,12 @@ def load_npy(path: Path) -> np.ndarray:
 
 def load_features(root: str | Path, clip_id: str, min_frames: int = 1) -> np.ndarray:
     """(T, 263) float32 features of one clip, validated."""
-    path = Path(root) / FEATURES_DIR / f"{clip_id}.npy"
+    return load_feature_file(Path(root) / FEATURES_DIR / f"{clip_id}.npy", min_frames)
+
+
+def load_feature_file(path: str | Path, min_frames: int = 1) -> np.ndarray:
+    """(T, 263) features from any .npy file, validated (shape, dtype, frames, finite)."""
+    path = Path(path)
     return _check_array(load_npy(path), (FEATURE_DIM,), path, min_frames)
 
 

@@ -48,18 +48,30 @@ def sample(
     greedy: bool = True,
     empty: str = "substitute",
     empty_token: int = 1,
+    prefix: Array | None = None,
+    prefix_lengths: Array | None = None,
 ) -> tuple[Array, Array]:
     """Sample until END (or `max_tokens`) for every row -> (tokens (B, max_tokens), lengths (B,)).
 
     Slots at and after a row's length hold `pad_token`. Pure and jittable (wrap it in jax.jit
     with the static arguments fixed); `empty` is 'substitute', 'keep' or 'raise' (the latter
     behaves like 'keep' here; call `check_empty` on the result outside jit).
+
+    Continuation: `prefix` (B, P) codes and `prefix_lengths` (B,) force row b's first
+    prefix_lengths[b] tokens (teacher forcing through the same cached steps); sampling takes over
+    after them, so a continued row's length is at least its prefix length.
     """
     if empty not in EMPTY_POLICIES:
         raise ValueError(f"empty must be one of {EMPTY_POLICIES}, got {empty!r}")
     if not greedy and key is None:
         raise ValueError("categorical sampling needs a PRNG key (pass key=jax.random.key(...))")
     b = batch_size
+    if (prefix is None) != (prefix_lengths is None):
+        raise ValueError("continuation needs both prefix and prefix_lengths")
+    if prefix is not None:
+        room = max_tokens - prefix.shape[1]
+        prefix = jnp.pad(jnp.asarray(prefix, jnp.int32), ((0, 0), (0, max(room, 0))))
+        prefix_lengths = jnp.asarray(prefix_lengths, jnp.int32)
     init = (
         state,
         jnp.zeros((), jnp.int32),  # position
@@ -77,6 +89,9 @@ def sample(
         state, position, prev, done, tokens, lengths = carry
         logits, state = step_fn(state, prev, position)
         token = pick(logits, key, position, greedy)
+        if prefix is not None:
+            forced = jax.lax.dynamic_index_in_dim(prefix, position, axis=1, keepdims=False)
+            token = jnp.where(position < prefix_lengths, forced, token)
         stop = token == end_token
         write = jnp.logical_and(~done, ~stop)
         column = jnp.where(write, token, pad_token)
@@ -128,10 +143,13 @@ def sample_transformer(
     greedy: bool = True,
     empty: str = "substitute",
     empty_token: int = 1,
+    prefix: Array | None = None,
+    prefix_lengths: Array | None = None,
 ) -> tuple[Array, Array]:
     """Codes for each CLIP feature (B, clip_dim) -> (tokens (B, block_size - 1), lengths (B,)).
 
-    Padding is PAD = K + 1; one compile per batch size (and per greedy / empty choice).
+    Padding is PAD = K + 1; one compile per batch size (and per greedy / empty choice, and with
+    or without a `prefix` to continue, see `sample`).
     """
     step = transformer_step_fn(model, params, clip)
     cache = gpt.init_cache(model, clip.shape[0], jnp.float32)
@@ -146,4 +164,6 @@ def sample_transformer(
         greedy=greedy,
         empty=empty,
         empty_token=empty_token,
+        prefix=prefix,
+        prefix_lengths=prefix_lengths,
     )

@@ -226,15 +226,27 @@ def resolve_text_encoder(
 
 
 def sample_tokens(
-    generator: Generator, features: np.ndarray, n: int, seed: int | None, greedy: bool
+    generator: Generator,
+    features: np.ndarray,
+    n: int,
+    seed: int | None,
+    greedy: bool,
+    prefix: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Text features (P, dim) -> (tokens (n * P, block_size - 1), lengths, empty (bool)) in one
     batched call; row s * P + p is sample s of prompt p. A row whose first pick is END becomes
-    the single code EMPTY_TOKEN (flagged in `empty`)."""
+    the single code EMPTY_TOKEN (flagged in `empty`). `prefix` (P, L) codes are continued
+    instead of starting from nothing (every row of prompt p continues prefix[p])."""
     clip = np.tile(np.asarray(features, np.float32), (n, 1))
     key = None if greedy else jax.random.key(int(seed))
+    forced = {}
+    if prefix is not None:
+        codes = np.tile(np.asarray(prefix, np.int32), (n, 1))
+        forced = {"prefix": codes, "prefix_lengths": np.full(len(codes), codes.shape[1])}
     with jax.threefry_partitionable(True):  # a row's draws do not depend on the batch size
-        tokens, lengths = generator.sample(jnp.asarray(clip), key, greedy=greedy, empty="keep")
+        tokens, lengths = generator.sample(
+            jnp.asarray(clip), key, greedy=greedy, empty="keep", **forced
+        )
     tokens, lengths = np.array(tokens), np.array(lengths)
     empty = lengths == 0
     tokens[empty, 0] = EMPTY_TOKEN
@@ -273,6 +285,44 @@ def _check_request(prompts: Sequence[str], n: int, seed: int | None, greedy: boo
     return prompts
 
 
+def write_sample(
+    out: Path,
+    clip_id: str,
+    features: np.ndarray,
+    joints: np.ndarray,
+    prompt: str,
+    *,
+    title: str,
+    bvh_file: bool = True,
+    gif: bool = True,
+    gif_stride: int = 1,
+) -> dict[str, str]:
+    """One motion under OUT in HumanML3D layout (features, joints, caption), plus OUT/bvh/ID.bvh
+    and OUT/gifs/ID.gif when asked -> the files written, relative to OUT."""
+    from bmocap_jax.viz.render import render_motions
+
+    layout.write_clip(
+        out,
+        clip_id,
+        joints=joints,
+        features=features,
+        captions=[layout.Caption(prompt)] if prompt else None,
+    )
+    files = {
+        "features": f"{layout.FEATURES_DIR}/{clip_id}.npy",
+        "joints": f"{layout.JOINTS_DIR}/{clip_id}.npy",
+    }
+    if bvh_file:
+        files["bvh"] = f"{BVH_DIR}/{clip_id}.bvh"
+        bvh.write_bvh(out / files["bvh"], bvh.export_bvh(joints, where=clip_id))
+    if gif:
+        files["gif"] = f"{GIF_DIR}/{clip_id}.gif"
+        render_motions(
+            [joints], out / files["gif"], titles=[title], caption=prompt, stride=gif_stride
+        )
+    return files
+
+
 def generate(
     generator: Generator,
     tokenizer: Tokenizer,
@@ -299,8 +349,6 @@ def generate(
     the same). An OUT that holds samples.json is refused unless `overwrite`.
     """
     from tqdm import tqdm
-
-    from bmocap_jax.viz.render import render_motions
 
     prompts = _check_request(prompts, n, seed, greedy)
     n = int(n)
@@ -333,31 +381,17 @@ def generate(
                 length = int(lengths[row])
                 frames = length * unit
                 clip_id = sample_id(p, s)
-                layout.write_clip(
+                files = write_sample(
                     out,
                     clip_id,
-                    joints=joints[row, :frames],
-                    features=feats[row, :frames],
-                    captions=[layout.Caption(prompt)],
+                    feats[row, :frames],
+                    joints[row, :frames],
+                    prompt,
+                    title=f"{clip_id} ({'greedy' if greedy else f'seed {seed}'})",
+                    bvh_file=bvh_files,
+                    gif=gifs,
+                    gif_stride=gif_stride,
                 )
-                files = {
-                    "features": f"{layout.FEATURES_DIR}/{clip_id}.npy",
-                    "joints": f"{layout.JOINTS_DIR}/{clip_id}.npy",
-                }
-                if bvh_files:
-                    files["bvh"] = f"{BVH_DIR}/{clip_id}.bvh"
-                    bvh.write_bvh(
-                        out / files["bvh"], bvh.export_bvh(joints[row, :frames], where=clip_id)
-                    )
-                if gifs:
-                    files["gif"] = f"{GIF_DIR}/{clip_id}.gif"
-                    render_motions(
-                        [joints[row, :frames]],
-                        out / files["gif"],
-                        titles=[f"{clip_id} ({'greedy' if greedy else f'seed {seed}'})"],
-                        caption=prompt,
-                        stride=gif_stride,
-                    )
                 samples.append(
                     {
                         "id": clip_id,
@@ -414,6 +448,12 @@ def _generate_items(
     return [m[: int(k.sum())] for m, k in zip(motions, mask)]
 
 
+def repeat_seed(seed: int, repeat: int) -> int:
+    """The sampling seed of one benchmark repeat, drawn from (seed, repeat)."""
+    key = jax.random.fold_in(jax.random.key(seed), repeat)
+    return int(jax.random.randint(key, (), 0, 2**31 - 1))
+
+
 def evaluate_generator(
     generator: Generator,
     tokenizer: Tokenizer,
@@ -448,9 +488,7 @@ def evaluate_generator(
 
     def generations(repeat: int, captions: list[int]) -> dict[str, np.ndarray]:
         texts = [it.captions[c].text for it, c in zip(items, captions)]
-        key_seed = int(
-            jax.random.randint(jax.random.fold_in(jax.random.key(seed), repeat), (), 0, 2**31 - 1)
-        )
+        key_seed = repeat_seed(seed, repeat)
         return dict(
             zip(
                 [it.name for it in items],

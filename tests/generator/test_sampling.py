@@ -193,3 +193,37 @@ def test_transformer_sampler_is_batched_and_bounded(tiny):
         assert np.all(t[:n] < 16) and np.all(t[n:] == 17)  # codes, then PAD = K + 1
     t2, _ = sampling.sample_transformer(params, clip, jax.random.key(0), model=model, greedy=False)
     assert np.asarray(t2).shape == (5, 8)
+
+
+def test_prefix_is_kept_and_continued_like_the_full_forward(tiny):
+    """Continuation: each row's prefix comes back unchanged, and every later greedy pick is the
+    argmax of the uncached forward over text + all tokens so far (an independent reference)."""
+    from bmocap_jax.generator.inference import Generator
+
+    model, params = tiny
+    rng = np.random.default_rng(3)
+    clip = jnp.asarray(rng.normal(size=(3, 8)), jnp.float32)
+    prefix = rng.integers(0, 16, size=(3, 4)).astype(np.int32)
+    plen = np.array([4, 2, 0], np.int32)  # row 2 has no prefix: plain sampling
+    gen = Generator(model, params, CFG)
+    tokens, lengths = gen.sample(clip, prefix=prefix, prefix_lengths=plen, empty="keep")
+    tokens, lengths = np.asarray(tokens), np.asarray(lengths)
+    plain, plain_len = gen.sample(clip[2:], empty="keep")
+    np.testing.assert_array_equal(tokens[2], np.asarray(plain)[0])
+    assert lengths[2] == int(np.asarray(plain_len)[0])
+    for row in range(3):
+        n = int(lengths[row])
+        assert n >= plen[row]
+        np.testing.assert_array_equal(tokens[row, : plen[row]], prefix[row, : plen[row]])
+        seq = list(tokens[row, : plen[row]])
+        while len(seq) < 8:
+            logits = gpt.logits(params, clip[row : row + 1], jnp.asarray([seq], jnp.int32), model)
+            nxt = int(np.argmax(np.asarray(logits)[0, len(seq)]))
+            if nxt == CFG.num_codes:
+                break
+            seq.append(nxt)
+        np.testing.assert_array_equal(tokens[row, :n], seq)
+    with pytest.raises(ValueError, match="leaves no room"):
+        gen.sample(clip, prefix=np.zeros((3, 9), np.int32), prefix_lengths=np.full(3, 9))
+    with pytest.raises(ValueError, match="batch"):
+        gen.sample(clip, prefix=prefix[:2], prefix_lengths=plen[:2])

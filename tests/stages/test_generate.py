@@ -240,3 +240,96 @@ def test_generation_benchmark_generates_anew_each_repeat(setup, monkeypatch):
     wanted.add("multimodality")
     assert wanted <= set(res["pred"])
     assert len(res["pred"]["fid"]["values"]) == 2 and res["generator"]["items"] == items
+
+
+# --------------------------------------------------------------------------------------------
+# Continuation (stages/continuation.py, `bmocap continue`)
+
+
+def _toy_clip(setup):
+    data = setup["root"] / "toy"
+    clip_id = layout.read_split(data, "all")[0]
+    return data / layout.FEATURES_DIR / f"{clip_id}.npy", layout.load_features(data, clip_id)
+
+
+def test_continuation_keeps_the_real_prefix_and_continues_its_codes(setup, tmp_path):
+    from bmocap_jax.stages import continuation as cont
+
+    path, real = _toy_clip(setup)
+    tok = setup["tokenizer"]
+    args = (setup["generator"], tok, setup["encoder"], path, 8)
+    summary = cont.continue_motion(*args, n=2, seed=3, out=tmp_path / "c", gifs=False)
+    codes = np.asarray(tok.encode_raw(real[None, :8]))[0]
+    assert summary["prefix_tokens"] == codes.tolist()
+    assert summary["text_source"] == "the clip's first caption" and summary["text"]
+    jumps = []
+    for s in summary["samples"]:
+        feats = layout.load_features(tmp_path / "c", s["id"])
+        joints = np.load(tmp_path / "c" / layout.JOINTS_DIR / f"{s['id']}.npy")
+        np.testing.assert_array_equal(feats[:8], real[:8])  # the real prefix, exactly
+        assert s["tokens"][:2] == codes.tolist()
+        assert len(feats) == max(4 * len(s["tokens"]), 8) == s["frames"]
+        # the continuation is the decode of prefix codes + new codes, past the prefix
+        whole = tok.decode_raw(np.asarray(s["tokens"])[None])[0]
+        np.testing.assert_allclose(feats[8:], whole[8 : len(feats)], atol=1e-5)
+        # seam jump, recomputed from the written joints: |v(8) - v(7)| in m/s
+        v = np.diff(joints.astype(np.float64), axis=0) * 20.0
+        if len(joints) > 8:
+            want = np.linalg.norm(v[7] - v[6], axis=-1).mean()
+            assert s["seam_jump_m_s"] == pytest.approx(want, rel=1e-5)
+        jumps.append(s["seam_jump_m_s"])
+    again = cont.continue_motion(
+        *args, n=2, seed=3, out=tmp_path / "c2", gifs=False, bvh_files=False
+    )
+    assert [s["tokens"] for s in again["samples"]] == [s["tokens"] for s in summary["samples"]]
+    rj = np.asarray(codec.decode(jnp.asarray(real)), np.float64)
+    vr = np.diff(rj, axis=0) * 20.0
+    assert summary["real_seam_jump_m_s"] == pytest.approx(
+        np.linalg.norm(vr[7] - vr[6], axis=-1).mean(), rel=1e-5
+    )
+
+
+def test_continuation_refuses_bad_prefixes_and_files(setup, tmp_path):
+    from bmocap_jax.stages import continuation as cont
+
+    path, real = _toy_clip(setup)
+    args = (setup["generator"], setup["tokenizer"], setup["encoder"])
+    with pytest.raises(ConfigError, match="multiple of the tokenizer's 4 frames.*try 4 or 8"):
+        cont.continue_motion(*args, path, 6, out=tmp_path / "a")
+    block = setup["generator"].config.block_size
+    with pytest.raises(ConfigError, match="leave room"):
+        cont.continue_motion(*args, path, 4 * (block - 1), out=tmp_path / "a")
+    short = tmp_path / "short.npy"
+    np.save(short, real[:4])
+    with pytest.raises(DataError, match="short.npy: 4 frames, shorter than the 8-frame prefix"):
+        cont.continue_motion(*args, short, 8, out=tmp_path / "a")
+    bad = tmp_path / "bad.npy"
+    np.save(bad, real[:, :200])
+    with pytest.raises(DataError, match=r"bad.npy: shape \(\d+, 200\), expected \(T, 263\)"):
+        cont.continue_motion(*args, bad, 8, out=tmp_path / "a")
+    assert not (tmp_path / "a").exists()
+
+
+def test_continuation_benchmark_and_cli(setup, tmp_path, capsys):
+    from bmocap_jax.data import text_motion as tm
+    from bmocap_jax.stages import continuation as cont
+
+    data = setup["root"] / "toy"
+    clips = layout.load_split(data, "all", captions=True).clips
+    evaluator = StubEvaluator(tm.build_vocabulary(c for clip in clips for c in clip.captions))
+    args = (setup["generator"], setup["tokenizer"], setup["encoder"], evaluator, data, 8, "all")
+    res = cont.evaluate_continuation(*args, repeats=2, seed=0, batch_size=8)
+    seam, items = res["seam"], res["continuation"]["items"]
+    assert seam["samples"] == 2 * items and len(res["pred"]["fid"]["values"]) == 2
+    assert np.isfinite(seam["real_jump_m_s"]) and seam["real_jump_m_s"] > 0
+    assert {"fid", "r_precision_top1", "diversity"} <= set(res["pred"])
+    path, _ = _toy_clip(setup)
+    base = ["continue", "--workdir", str(setup["gen_dir"]), "--tokenizer", str(setup["tok_dir"])]
+    out = tmp_path / "cli"
+    argv = [*base, "--motion", str(path), "--prefix-frames", "8", "--greedy", "--no-gif"]
+    assert cli_main([*argv, "--text", "a person waves", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "continued 8 of" in said and "'a person waves' (given)" in said
+    assert json.loads((out / cont.SUMMARY_FILE).read_text())["greedy"] is True
+    assert cli_main([*base, "--data", str(data), "--prefix-frames", "8", "--out", "x.json"]) == 2
+    assert "needs --evaluator" in capsys.readouterr().err
