@@ -56,6 +56,7 @@ def add_generation_arguments(parser: argparse.ArgumentParser, samples: bool = Tr
         required=True,
         help="a generator workdir, T2M-GPT's net_best_fid.pth or a converted T2M-GPT folder",
     )
+    add_checkpoint_argument(parser)
     parser.add_argument(
         "--tokenizer",
         type=Path,
@@ -96,6 +97,17 @@ def add_generation_arguments(parser: argparse.ArgumentParser, samples: bool = Tr
         )
 
 
+def add_checkpoint_argument(parser: argparse.ArgumentParser) -> None:
+    """Which checkpoint of a generator workdir to use."""
+    parser.add_argument(
+        "--checkpoint",
+        choices=("latest", "best_fid"),
+        default="latest",
+        help="of a generator workdir: the latest checkpoint (default) or the one of the lowest "
+        "validation FID (trained with --val-data; T2M-GPT evaluates its net_best_fid)",
+    )
+
+
 def add_sample_file_arguments(parser: argparse.ArgumentParser) -> None:
     """What is written beside each sample's features and joints."""
     parser.add_argument("--no-bvh", action="store_true", help="write no BVH files")
@@ -109,7 +121,9 @@ def generation_models(args: argparse.Namespace):
     every pairing checked."""
     from bmocap_jax.stages import generate
 
-    generator = generate.load_generator_source(args.workdir, n_head=args.n_head)
+    generator = generate.load_generator_source(
+        args.workdir, n_head=args.n_head, checkpoint=args.checkpoint
+    )
     tokenizer = generate.load_tokenizer_source(args.tokenizer, meta=args.meta)
     generate.check_tokenizer(generator, tokenizer)
     encoder, info = generate.resolve_text_encoder(generator, args.encoder, args.clip)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from bmocap_jax.cli.arguments import check_resume
+from bmocap_jax.cli.arguments import add_checkpoint_argument, check_resume
 from bmocap_jax.configs import generator as generator_config
 from bmocap_jax.data import text_tokens
 from bmocap_jax.errors import ConfigError
@@ -47,6 +47,22 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="e.g. --set run.steps=500 --set init.token_rows=keep",
     )
     train.add_argument("--resume", action="store_true", help="continue the run in --workdir")
+    val = train.add_argument_group(
+        "validation (T2M-GPT's: greedy generations of the val split every run.eval_every steps; "
+        "the lowest FID is kept in WORKDIR/best_fid)"
+    )
+    val.add_argument("--val-data", type=Path, default=None, help="a HumanML3D-layout folder")
+    val.add_argument("--val-split", default="val")
+    val.add_argument("--evaluator", type=Path, default=None, help="a text-motion evaluator")
+    val.add_argument(
+        "--tokenizer", type=Path, default=None, help="the tokenizer that made --tokens"
+    )
+    val.add_argument(
+        "--clip", type=Path, default=None, help="CLIP weights, when the text features are CLIP's"
+    )
+    val.add_argument(
+        "--val-batch-size", type=int, default=32, help="R-precision batch (the protocol's 32)"
+    )
     train.set_defaults(func=run_train)
     ev = cmds.add_parser("eval", help="T2M-GPT's generation benchmark with 95%% intervals")
     ev.add_argument(
@@ -58,6 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument(
         "--data", type=Path, required=True, help="a captioned dataset (HumanML3D layout)"
     )
+    add_checkpoint_argument(ev)
     ev.add_argument("--evaluator", type=Path, required=True, help="a text-motion evaluator folder")
     ev.add_argument("--split", default="test")
     ev.add_argument("--repeats", type=int, default=20)
@@ -93,7 +110,10 @@ def resolve_config(args: argparse.Namespace) -> generator_config.GeneratorConfig
 def run_train(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
     check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
-    out = driver.train(cfg, args.workdir, args.tokens, args.text_features, init_from=args.init)
+    validate = validation_from_args(args, cfg)
+    out = driver.train(
+        cfg, args.workdir, args.tokens, args.text_features, init_from=args.init, validate=validate
+    )
     last = out["last"]
     print(
         f"trained to step {out['steps']} in {args.workdir}"
@@ -101,7 +121,44 @@ def run_train(args: argparse.Namespace) -> int:
     )
     if last:
         print(f"loss {last['loss']:.4f}  accuracy {last['accuracy']:.3f}")
+    if out["best_fid"] is not None:
+        best = out["best_fid"]
+        print(f"best validation FID {best['fid']:.4f} at step {best['step']} "
+              f"({args.workdir / driver.BEST_FID})")
+    else:
+        print("no validation (give --val-data, --evaluator and --tokenizer to keep a best-FID "
+              "checkpoint)")
     return 0
+
+
+def validation_from_args(args: argparse.Namespace, cfg):
+    """The validation the --val-data flags ask for (all three or none), its text encoder
+    rebuilt from the text-feature cache and checked against it."""
+    from bmocap_jax.interop.t2m_evaluator import load_evaluator
+    from bmocap_jax.stages import generate, text_features
+    from bmocap_jax.stages.tokenizer import tokenizer_hash
+
+    given = {"--val-data": args.val_data, "--evaluator": args.evaluator,
+             "--tokenizer": args.tokenizer}
+    if all(v is None for v in given.values()):
+        return None
+    missing = [k for k, v in given.items() if v is None]
+    if missing:
+        raise ConfigError(f"validation needs --val-data, --evaluator and --tokenizer; "
+                          f"missing {', '.join(missing)}")
+    _, meta = text_features.load_text_features(args.text_features)
+    kind = meta.get("encoder", {}).get("kind")
+    encoder = text_features.build_encoder(kind, args.clip)
+    text_features.load_text_features(args.text_features, fingerprint=encoder.fingerprint)
+    tokenizer = generate.load_tokenizer_source(args.tokenizer)
+    want = text_tokens.read_token_index(args.tokens)["tokenizer_hash"]
+    if tokenizer_hash(tokenizer) != want:
+        raise ConfigError(f"--tokenizer {args.tokenizer} is not the tokenizer that made "
+                          f"{args.tokens} ({want})")
+    return generate.fid_validation(
+        tokenizer, encoder, load_evaluator(args.evaluator), args.val_data, args.val_split,
+        batch_size=args.val_batch_size, seed=cfg.run.seed,
+    )
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -112,7 +169,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
     if args.repeats < 1:
         raise ConfigError(f"--repeats must be at least 1, got {args.repeats}")
-    generator = generate.load_generator_source(args.workdir)
+    generator = generate.load_generator_source(args.workdir, checkpoint=args.checkpoint)
     tokenizer = generate.load_tokenizer_source(args.tokenizer)
     encoder, _ = generate.resolve_text_encoder(generator, args.text_features_encoder, args.clip)
     results = generate.evaluate_generator(

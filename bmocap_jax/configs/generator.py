@@ -53,6 +53,7 @@ class RunConfig:
     steps: int = 300_000
     log_every: int = 100
     checkpoint_every: int = 10_000
+    eval_every: int = 10_000  # validation (when given) every this many steps and at the end
     seed: int = 123
     devices: int = 0  # 0: all available devices on the data mesh
 
@@ -72,7 +73,7 @@ CPU_SMALL = GeneratorConfig(
     model=ModelConfig(embed_dim=128, num_layers=2, n_head=4),
     optim=OptimConfig(lr=5e-4, milestones=(1_500,), gamma=0.2),
     data=DataConfig(batch_size=32),
-    run=RunConfig(steps=2_000, log_every=50, checkpoint_every=500),
+    run=RunConfig(steps=2_000, log_every=50, checkpoint_every=500, eval_every=500),
 )
 
 PRESETS = {"paper": PAPER, "cpu_small": CPU_SMALL}

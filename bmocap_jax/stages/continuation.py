@@ -74,8 +74,19 @@ def splice(
         feats.append(
             np.concatenate([prefixes[row], decoded[row, n:frames]], 0).astype(np.float32)
         )
-    joints = [np.asarray(codec.decode(jnp.asarray(f))) for f in feats]
-    return feats, joints
+    return feats, decode_joints(feats)
+
+
+def decode_joints(features: list[np.ndarray], pad_to: int = 200) -> list[np.ndarray]:
+    """Joints (T_i, 22, 3) of motions of any lengths, decoded in one padded batch (one compile
+    for every batch of up to `pad_to` frames, T2M-GPT's longest motion)."""
+    width = max(pad_to, max(len(f) for f in features))
+    batch = np.zeros((len(features), width, codec.FEATURE_DIM), np.float32)
+    mask = np.zeros((len(features), width), bool)
+    for i, f in enumerate(features):
+        batch[i, : len(f)], mask[i, : len(f)] = f, True
+    joints = np.asarray(codec.decode(jnp.asarray(batch), jnp.asarray(mask)))
+    return [j[: len(f)] for j, f in zip(joints, features)]
 
 
 def seam_jump(joints: np.ndarray, seam: int, fps: float = float(topo.FPS)) -> float:
@@ -144,8 +155,7 @@ def continue_motion(
     cond = np.asarray(encoder.encode([text]), np.float32)
     tokens, lengths, _ = gen.sample_tokens(generator, cond, int(n), seed, greedy, prefix=codes)
     feats, joints = splice(tokenizer, np.repeat(prefix, int(n), 0), tokens, lengths)
-    real_joints = np.asarray(codec.decode(jnp.asarray(features)))
-    real_jump = seam_jump(real_joints, int(prefix_frames))
+    real_jump = seam_jump(decode_joints([features])[0], int(prefix_frames))
     samples, ids = [], []
     for s in range(int(n)):
         clip_id = f"{s:03d}"
@@ -226,7 +236,7 @@ def evaluate_continuation(
     real = [features[it.clip_id][it.start : it.stop] for it in items]
     prefixes = np.stack([r[:n_pre] for r in real]).astype(np.float32)
     codes = prefix_codes(tokenizer, prefixes)
-    real_jumps = [seam_jump(np.asarray(codec.decode(jnp.asarray(r))), n_pre) for r in real]
+    real_jumps = [seam_jump(j, n_pre) for j in decode_joints(real)]
     jumps: list[float] = []
     no_continuation = []
 

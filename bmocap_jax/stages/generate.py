@@ -45,14 +45,22 @@ def _is_workdir(path: Path) -> bool:
     return (path / "checkpoints").is_dir()
 
 
-def load_generator_source(path: str | Path, n_head: int | None = None) -> Generator:
-    """A generator from a training workdir (`stages.generator.load_generator`), T2M-GPT's
-    transformer .pth or a folder converted by `bmocap import-t2mgpt`."""
+def load_generator_source(
+    path: str | Path, n_head: int | None = None, checkpoint: str = "latest"
+) -> Generator:
+    """A generator from a training workdir (`stages.generator.load_generator`: its latest or
+    best_fid checkpoint), T2M-GPT's transformer .pth or a folder converted by `bmocap
+    import-t2mgpt`."""
     from bmocap_jax.interop import t2mgpt
 
     path = Path(path)
     if _is_workdir(path):
-        generator = generator_stage.load_generator(path)
+        generator = generator_stage.load_generator(path, checkpoint=checkpoint)
+    elif checkpoint != "latest":
+        raise ConfigError(
+            f"--checkpoint {checkpoint} picks a checkpoint of a generator workdir; {path} is "
+            "not one (give T2M-GPT's net_best_fid.pth itself)"
+        )
     elif path.is_file() or t2mgpt.is_converted_folder(path):
         generator = t2mgpt.load_transformer(path, n_head=n_head)
     else:
@@ -439,11 +447,12 @@ def generate(
 
 
 def _generate_items(
-    generator, tokenizer, encoder, texts: list[str], key_seed: int
+    generator, tokenizer, encoder, texts: list[str], key_seed: int, greedy: bool = False
 ) -> list[np.ndarray]:
-    """One categorical sample per text, decoded to unnormalised features cut to its length."""
+    """One sample per text (categorical, or the argmax), decoded to unnormalised features cut
+    to its length."""
     feats = np.asarray(encoder.encode(texts), np.float32)
-    tokens, lengths, _ = sample_tokens(generator, feats, 1, key_seed, greedy=False)
+    tokens, lengths, _ = sample_tokens(generator, feats, 1, key_seed, greedy=greedy)
     motions, _, mask = decode_tokens(tokenizer, tokens, lengths)
     return [m[: int(k.sum())] for m, k in zip(motions, mask)]
 
@@ -466,13 +475,15 @@ def evaluate_generator(
     seed: int = 0,
     mm_samples: int = 0,
     batch_size: int = 32,
+    greedy: bool = False,
     progress: bool = False,
 ) -> dict:
     """FID, R-precision top 1/2/3, MM-Dist, Diversity (and MultiModality with `mm_samples`) of
     generations, with 95% intervals over `repeats`. Every repeat generates the test set anew
     (categorical sampling, key from (seed, repeat)) from the captions that repeat draws, as
     T2M-GPT's evaluation does; MultiModality uses `mm_samples` generations of each item's first
-    caption (T2M-GPT: 30 for every test text)."""
+    caption (T2M-GPT: 30 for every test text). `greedy` takes the argmax instead (T2M-GPT's
+    validation during training)."""
     from bmocap_jax.data import text_motion as tm
     from bmocap_jax.evaluation import protocol
 
@@ -492,7 +503,7 @@ def evaluate_generator(
         return dict(
             zip(
                 [it.name for it in items],
-                _generate_items(generator, tokenizer, encoder, texts, key_seed),
+                _generate_items(generator, tokenizer, encoder, texts, key_seed, greedy),
             )
         )
 
@@ -511,6 +522,32 @@ def evaluate_generator(
     results["generator"] = {
         "workdir": generator.meta.get("workdir") or generator.meta.get("path"),
         "tokenizer_hash": generator.meta.get("tokenizer_hash"),
-        "split": split, "items": len(items), "mm_samples": mm_samples,
+        "split": split, "items": len(items), "mm_samples": mm_samples, "greedy": greedy,
     }
     return results
+
+
+VALIDATION_METRICS = ("fid", "r_precision_top1", "r_precision_top3", "mm_dist", "diversity")
+
+
+def fid_validation(
+    tokenizer: Tokenizer,
+    encoder: TextEncoderLike,
+    evaluator,
+    data_root: str | Path,
+    split: str = "val",
+    *,
+    batch_size: int = 32,
+    seed: int = 0,
+) -> generator_stage.Validate:
+    """The validation `bmocap generator train --val-data` runs: T2M-GPT's (greedy generations of
+    the split, one pass) -> {fid, r_precision_top1/3, mm_dist, diversity}."""
+
+    def validate(generator: Generator) -> dict:
+        res = evaluate_generator(
+            generator, tokenizer, encoder, evaluator, data_root, split, repeats=1, seed=seed,
+            batch_size=batch_size, greedy=True,
+        )
+        return {k: res["pred"][k]["mean"] for k in VALIDATION_METRICS if k in res["pred"]}
+
+    return validate

@@ -3,6 +3,7 @@ text-feature cache, in a workdir that resumes bit-identically (docs/generator.md
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache, partial
 from pathlib import Path
 
@@ -24,7 +25,12 @@ from bmocap_jax.interop import t2mgpt
 from bmocap_jax.stages.text_features import load_text_features
 
 CHECKPOINTS = "checkpoints"
+BEST_FID = "best_fid"  # the checkpoint of the lowest validation FID (T2M-GPT's net_best_fid)
+CHECKPOINT_KINDS = {"latest": CHECKPOINTS, "best_fid": BEST_FID}
 LOG = "log.jsonl"
+
+# validate(generator) -> metrics with 'fid' (stages.generate.fid_validation builds one)
+Validate = Callable[[Generator], dict]
 
 
 def training_batches(tokens: Path, text_features: Path, cfg: GeneratorConfig):
@@ -116,22 +122,80 @@ def _load_pretrained(path: Path, cfg: GeneratorConfig, tokenizer_hash: str) -> t
     return pretrained_params(source, cfg, same, str(path))
 
 
-def load_generator(workdir: str | Path, step: int | None = None) -> Generator:
-    """The generator of a training workdir (latest checkpoint by default)."""
+def load_generator(
+    workdir: str | Path, step: int | None = None, checkpoint: str = "latest"
+) -> Generator:
+    """The generator of a training workdir: its latest checkpoint (or `step`), or with
+    checkpoint='best_fid' the one of the lowest validation FID."""
+    if checkpoint not in CHECKPOINT_KINDS:
+        raise ConfigError(
+            f"checkpoint must be one of {', '.join(CHECKPOINT_KINDS)}, got {checkpoint!r}"
+        )
+    command = "bmocap generator train" + (" --val-data ..." if checkpoint == "best_fid" else "")
     trained = checkpointing.open_trained(
-        workdir, "generator", "bmocap generator train", CHECKPOINTS
+        workdir, f"generator ({checkpoint})", command, CHECKPOINT_KINDS[checkpoint]
     )
     with trained as ckpt:
+        step = ckpt.latest_step() if step is None else step
         saved = ckpt.read_config(step)
         cfg = config_from_dict(saved["generator"])
         state, _, _ = ckpt.restore(_abstract_state(cfg, sharding.make_mesh(1)), step)
     model = gsteps.build_model(cfg.model)
-    return Generator(
-        model,
-        state.params,
-        gsteps.gpt_config(cfg.model),
-        {"tokenizer_hash": saved.get("tokenizer_hash"), "workdir": str(workdir)},
-    )
+    meta = {
+        "tokenizer_hash": saved.get("tokenizer_hash"),
+        "workdir": str(workdir),
+        "checkpoint": f"{checkpoint} (step {step})",
+    }
+    if "validation" in saved:
+        meta["validation"] = saved["validation"]
+    return Generator(model, state.params, gsteps.gpt_config(cfg.model), meta)
+
+
+class BestFid:
+    """The lowest validation FID so far and its checkpoint in WORKDIR/best_fid (kept across
+    resumes: the saved record is read back on start)."""
+
+    def __init__(self, directory: Path, config: dict):
+        self.ckpt = checkpointing.Checkpointer(directory, max_to_keep=1)
+        self.config = config
+        self.step, self.fid = None, float("inf")
+        last = self.ckpt.latest_step()
+        if last is not None:
+            saved = self.ckpt.read_config(last).get("validation", {})
+            self.step, self.fid = last, float(saved.get("fid", float("inf")))
+
+    def offer(self, step: int, state, metrics: dict) -> bool:
+        """Save `state` when its FID is the lowest yet; True when it was."""
+        fid = float(metrics["fid"])
+        if not np.isfinite(fid) or fid >= self.fid:
+            return False
+        self.ckpt.save(step, state, {}, {**self.config, "validation": {**metrics, "step": step}})
+        self.step, self.fid = step, fid
+        return True
+
+    def close(self) -> None:
+        self.ckpt.close()
+
+
+def _validation_hook(validate: Validate, best: BestFid, cfg: GeneratorConfig, meta: dict):
+    """The loop's evaluate(step, state): validate the current params, keep the best, and
+    return the record to log."""
+    model, gpt_cfg = gsteps.build_model(cfg.model), gsteps.gpt_config(cfg.model)
+
+    every = cfg.run.eval_every
+
+    def evaluate(step: int, state) -> dict:
+        if step != cfg.run.steps and not (every and step % every == 0):
+            return {}  # the end of a partial run (max_steps): an uninterrupted run skips it too
+        generator = Generator(model, jax.device_get(state.params), gpt_cfg, dict(meta))
+        metrics = {k: float(v) for k, v in validate(generator).items()}
+        if "fid" not in metrics:
+            raise ConfigError("the validation must return an 'fid' (see generate.fid_validation)")
+        improved = best.offer(step, state, metrics)
+        record = {f"val_{k}": v for k, v in metrics.items()}
+        return {**record, "best_fid": best.fid, "best_step": best.step, "improved": improved}
+
+    return evaluate
 
 
 def train(
@@ -141,12 +205,15 @@ def train(
     text_features: str | Path,
     *,
     init_from: str | Path | None = None,
+    validate: Validate | None = None,
     progress: bool = True,
     max_steps: int | None = None,
 ) -> dict:
     """Train (or resume, or fine-tune from `init_from`) a generator; returns run facts.
 
-    `max_steps` stops early (the schedule still follows cfg.run.steps) - used to test resuming.
+    `validate` (stages.generate.fid_validation) runs every cfg.run.eval_every steps and at the
+    end; the params of the lowest FID are kept in WORKDIR/best_fid. `max_steps` stops early
+    (the schedule still follows cfg.run.steps) - used to test resuming.
     """
     workdir, tokens, text_features = Path(workdir), Path(tokens), Path(text_features)
     ds, index, meta = training_batches(tokens, text_features, cfg)
@@ -201,6 +268,11 @@ def train(
     truncate_jsonl(workdir / LOG, start)
     step_fn = _jitted_step(cfg.model, cfg.optim, cfg.data.pkeep, cfg.run.seed, n_dev)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
+    best = evaluate = None
+    if validate is not None:
+        best = BestFid(workdir / BEST_FID, config_dict)
+        meta = {"tokenizer_hash": tokenizer_hash, "workdir": str(workdir)}
+        evaluate = _validation_hook(validate, best, cfg, meta)
     state, last = loop.run_steps(
         step_fn,
         state,
@@ -217,8 +289,12 @@ def train(
         desc="generator",
         progress=progress,
         require_finite="loss",
+        evaluate=evaluate,
+        evaluate_every=cfg.run.eval_every if validate is not None else 0,
     )
     ckpt.close()
+    if best is not None:
+        best.close()
     return {
         "workdir": str(workdir),
         "steps": end,
@@ -226,6 +302,7 @@ def train(
         "last": last,
         "items": len(index.get("clips", [])),
         "tokenizer_hash": tokenizer_hash,
+        "best_fid": None if best is None else {"fid": best.fid, "step": best.step},
     }
 
 

@@ -333,3 +333,55 @@ def test_continuation_benchmark_and_cli(setup, tmp_path, capsys):
     assert json.loads((out / cont.SUMMARY_FILE).read_text())["greedy"] is True
     assert cli_main([*base, "--data", str(data), "--prefix-frames", "8", "--out", "x.json"]) == 2
     assert "needs --evaluator" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------
+# Validation during training: the best-FID checkpoint
+
+
+def test_training_keeps_the_best_fid_checkpoint_across_a_resume(setup, tmp_path):
+    import jax
+
+    from bmocap_jax.data import text_motion as tm
+    from bmocap_jax.infra.logging import read_jsonl
+
+    root, data = setup["root"], setup["root"] / "toy"
+    clips = layout.load_split(data, "all", captions=True).clips
+    evaluator = StubEvaluator(tm.build_vocabulary(c for clip in clips for c in clip.captions))
+    real = driver.fid_validation(
+        setup["tokenizer"], setup["encoder"], evaluator, data, "all", batch_size=8
+    )
+    scripted, seen = iter([3.0, 1.0, 2.0]), []
+
+    def validate(generator):
+        metrics = real(generator)
+        seen.append(metrics)
+        return {**metrics, "fid": next(scripted)}
+
+    cfg = gc.get_config(
+        "cpu_small",
+        GENERATOR + ["model.num_codes=32", "run.eval_every=2", "run.checkpoint_every=2"],
+    )
+    wd = tmp_path / "gen"
+    args = (cfg, wd, root / "tokens", root / "text")
+    gen_stage.train(*args, validate=validate, progress=False, max_steps=4)
+    out = gen_stage.train(*args, validate=validate, progress=False)  # resumes at 4, ends at 6
+    assert out["best_fid"] == {"fid": 1.0, "step": 4}
+    records = [r for r in read_jsonl(wd / gen_stage.LOG) if "val_fid" in r]
+    assert [(r["step"], r["val_fid"], r["best_step"]) for r in records] == [
+        (2, 3.0, 2), (4, 1.0, 4), (6, 2.0, 4)
+    ]
+    best = gen_stage.load_generator(wd, checkpoint="best_fid")
+    assert best.meta["checkpoint"] == "best_fid (step 4)"
+    assert best.meta["validation"]["fid"] == 1.0
+    at4 = gen_stage.load_generator(wd, step=4)
+    jax.tree.map(np.testing.assert_array_equal, best.params, at4.params)
+    # the real validation: greedy generations of the split, so the same params give the same
+    # numbers, and they are finite protocol metrics
+    assert set(seen[0]) == set(driver.VALIDATION_METRICS)
+    assert all(np.isfinite(v) for v in seen[0].values())
+    assert real(best) == real(at4)
+    with pytest.raises(ConfigError, match="picks a checkpoint of a generator workdir"):
+        driver.load_generator_source(root / "missing.pth", checkpoint="best_fid")
+    with pytest.raises(DataError, match="generator \\(best_fid\\)"):
+        gen_stage.load_generator(setup["gen_dir"], checkpoint="best_fid")
