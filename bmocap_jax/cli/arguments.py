@@ -128,3 +128,84 @@ def generation_models(args: argparse.Namespace):
     generate.check_tokenizer(generator, tokenizer)
     encoder, info = generate.resolve_text_encoder(generator, args.encoder, args.clip)
     return generator, tokenizer, encoder, info
+
+
+# --------------------------------------------------------------------------------------------
+# Numeric flags checked where they are parsed (argparse `type=` functions): a bad value is an
+# argparse error naming the flag and what it expects (usage line, exit status 2).
+
+
+def _number(text: str, kind, expected: str):
+    try:
+        return kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    value = _number(text, int, "a whole number >= 1")
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: a whole number >= 0."""
+    value = _number(text, int, "a whole number >= 0")
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number (no nan or inf)."""
+    import math
+
+    value = _number(text, float, "a finite number")
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    import math
+
+    value = _number(text, float, "a finite number > 0")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def add_strict_argument(parser: argparse.ArgumentParser) -> None:
+    """--strict, for every command that reads a dataset split for training or synthesis."""
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail (exit 2) if any clip the split lists is missing, broken or too short, "
+        "instead of skipping it; skipped clips are always counted on screen and listed in the "
+        "run record",
+    )
+
+
+def add_bvh_limit_arguments(parser: argparse.ArgumentParser) -> None:
+    """--max-frames, --max-joints, --max-depth, --max-values: the `data.bvh.BvhLimits` on each
+    BVH file (import-bvh, render)."""
+    from bmocap_jax.data import bvh
+
+    for name, flag in bvh.LIMIT_FLAGS.items():
+        parser.add_argument(
+            flag,
+            type=positive_int,
+            default=None,
+            metavar="N",
+            help=f"{bvh.LIMIT_HELP[name]} (default {getattr(bvh.DEFAULT_LIMITS, name)})",
+        )
+
+
+def bvh_limits_from_args(args: argparse.Namespace):
+    """The `BvhLimits` that `add_bvh_limit_arguments`' flags ask for."""
+    from bmocap_jax.data import bvh
+
+    return bvh.limits_with(**{name: getattr(args, name) for name in bvh.LIMIT_FLAGS})

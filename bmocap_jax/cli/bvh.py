@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from bmocap_jax.cli.arguments import add_bvh_limit_arguments, bvh_limits_from_args, positive_float
 from bmocap_jax.data import bvh
 from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.stages import bvh_import
@@ -72,15 +73,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     imp.add_argument("--split", default="all", help="split file to write the IDs to (default: all)")
     imp.add_argument(
-        "--fps", type=float, default=bvh.TARGET_FPS, help="output frame rate (default 20)"
+        "--fps", type=positive_float, default=bvh.TARGET_FPS, help="output frame rate (default 20)"
     )
     imp.add_argument("--mode", choices=codec.MODES, default="reference", help="feature codec mode")
+    add_bvh_limit_arguments(imp)
     imp.set_defaults(func=run_import)
 
     exp = sub.add_parser("export-bvh", help="joints (T,22,3) or features (T,263) .npy -> BVH file")
     exp.add_argument("motion", type=Path, metavar="JOINTS_OR_FEATURES.npy")
     exp.add_argument("out", type=Path, metavar="OUT.bvh")
-    exp.add_argument("--fps", type=float, default=bvh.TARGET_FPS)
+    exp.add_argument(
+        "--fps", type=positive_float, default=bvh.TARGET_FPS, help="frame rate (default 20)"
+    )
     exp.add_argument(
         "--units", choices=tuple(bvh.UNITS), default="m", help="BVH length unit (default m)"
     )
@@ -107,6 +111,7 @@ def run_import(args: argparse.Namespace) -> int:
         split=args.split,
         fps=args.fps,
         mode=args.mode,
+        limits=bvh_limits_from_args(args),
     )
     print(
         f"imported {summary['clips']} clip(s) into {args.out} ({summary['source_frames']} source "

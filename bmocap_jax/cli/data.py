@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from bmocap_jax.data import humanml3d as layout
@@ -29,7 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmds = check.add_subparsers(dest="data_command", metavar="ACTION")
     cmds.required = True
     c = cmds.add_parser(
-        "check", help="load a HumanML3D-layout folder and report missing or broken clips"
+        "check",
+        help="load a HumanML3D-layout folder and report missing or broken clips "
+        "(exit 1 when it finds any)",
+        description="Load every clip a split lists and report each missing, unreadable, "
+        "mis-shaped or non-finite one with its reason. Exit status: 0 when every clip loads, "
+        "1 when any problem was found (or no clip loads), 2 when the folder or split file is "
+        "missing.",
     )
     c.add_argument("root", type=Path)
     c.add_argument("--split", default="all")
@@ -57,4 +64,7 @@ def run_check(args: argparse.Namespace) -> int:
         print(f"  {problem.id}: {problem.reason}")
     if len(result.problems) > 20:
         print(f"  ... {len(result.problems) - 20} more")
-    return 0 if result.clips else 1
+    if result.problems or not result.clips:
+        print(f"{len(result.problems)} problem(s) found", file=sys.stderr)
+        return 1
+    return 0

@@ -24,9 +24,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="a real HumanML3D folder instead of the embedded data",
     )
+    cmd.add_argument(
+        "--no-shared",
+        action="store_true",
+        help="ignore the shared real data (HumanML3D samples, pose prior), as on a fresh machine",
+    )
     cmd.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    demo.run_demo(args.out, args.quick, args.seed, args.data)
+    demo.run_demo(args.out, args.quick, args.seed, args.data, shared=not args.no_shared)
     return 0

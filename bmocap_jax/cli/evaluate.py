@@ -9,6 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from bmocap_jax.cli.arguments import non_negative_int, positive_int
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     group = sub.add_parser("evaluator", help="train or convert the text-motion evaluator")
@@ -37,7 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="override a config field, e.g. --set model.dim_text_hidden=64 (repeatable)",
     )
     train.add_argument(
-        "--steps", type=int, default=None, help="co-embedding steps (config field 'steps')"
+        "--steps",
+        type=non_negative_int,
+        default=None,
+        help="co-embedding steps (config field 'steps', >= 0)",
     )
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -93,7 +98,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "full: use each prediction whole (generations)",
     )
     mot.add_argument("--split", default="test")
-    mot.add_argument("--repeats", type=int, default=20)
+    mot.add_argument(
+        "--repeats",
+        type=positive_int,
+        default=20,
+        help="repetitions of the protocol's random batching, >= 1 (default 20)",
+    )
     mot.add_argument("--seed", type=int, default=0)
     mot.add_argument(
         "--out",

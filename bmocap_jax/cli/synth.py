@@ -6,7 +6,13 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from bmocap_jax.cli.arguments import add_prior_arguments, prior_from_args
+from bmocap_jax.cli.arguments import (
+    add_prior_arguments,
+    add_strict_argument,
+    positive_float,
+    positive_int,
+    prior_from_args,
+)
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.stages import synth
@@ -19,9 +25,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "data", type=Path, help="source dataset (HumanML3D layout; its new_joints are used)"
     )
-    p.add_argument("out", type=Path, help="output folder (re-running resumes unfinished shards)")
     p.add_argument(
-        "--multiplier", type=float, default=None, help="synthetic rows per real row (the paper: 64)"
+        "out",
+        type=Path,
+        help="output folder (re-running resumes: finished shards are checked against their "
+        "manifests and redone when a file is missing or damaged)",
+    )
+    p.add_argument(
+        "--multiplier",
+        type=positive_float,
+        default=None,
+        help="synthetic rows per real row, a finite number > 0 (the paper: 64)",
     )
     p.add_argument("--seed", type=int, default=None, help="seed (the paper: 111)")
     p.add_argument(
@@ -36,8 +50,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--split", default=None, help="source split (default train)")
     p.add_argument(
-        "--shard-clips", type=int, default=None, help="source clips per shard (default 32)"
+        "--shard-clips",
+        type=positive_int,
+        default=None,
+        help="source clips per shard, >= 1 (default 32)",
     )
+    add_strict_argument(p)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="e.g. --set evolution.generations=5 --set synthesis.frames=65")
     add_prior_arguments(p)
@@ -67,8 +85,22 @@ def run(args: argparse.Namespace) -> int:
             "or --no-trajectory"
         )
     cfg = resolve_config(args)
+    synth.check_config(cfg)
     prior = prior_from_args(args)
-    summary = synth.synthesize_dataset(args.data, args.out, cfg, prior, args.trajectory)
+    summary = synth.synthesize_dataset(
+        args.data, args.out, cfg, prior, args.trajectory, strict=args.strict
+    )
+    if summary["redone_shards"]:
+        print(
+            f"redid {len(summary['redone_shards'])} finished shard(s) whose files were missing "
+            f"or damaged: {', '.join(f'{s:05d}' for s in summary['redone_shards'])}"
+        )
+    if summary["skipped_source_clips"]:
+        print(
+            f"skipped {summary['skipped_source_clips']} of "
+            f"{summary['skipped_source_clips'] + summary['source_clips']} listed source clips "
+            f"(listed under 'clips' in {args.out / 'provenance.json'})"
+        )
     if summary.get("complete"):
         print(
             f"wrote {summary['motions']} motions ({summary['frames']} frames, "

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from bmocap_jax import fileio
-from bmocap_jax.cli.arguments import check_resume
+from bmocap_jax.cli.arguments import add_strict_argument, check_resume, positive_int
 from bmocap_jax.configs import tokenizer as tokenizer_config
 from bmocap_jax.stages import tokenizer as driver
 
@@ -35,8 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     train.add_argument("--resume", action="store_true", help="continue the run in WORKDIR")
     train.add_argument("--init-from", type=Path, default=None,
                        help="start from another tokenizer workdir or a converted T2M-GPT folder")
-    train.add_argument("--steps", type=int, default=None, help="shorthand for --set run.steps=N")
+    train.add_argument(
+        "--steps", type=positive_int, default=None, help="shorthand for --set run.steps=N (N >= 1)"
+    )
     train.add_argument("--seed", type=int, default=None, help="shorthand for --set run.seed=S")
+    add_strict_argument(train)
     train.set_defaults(func=run_train)
 
     ev = cmds.add_parser(
@@ -80,7 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     tok.add_argument("--out", type=Path, required=True, help="the token folder to write")
     tok.add_argument("--split", default="train", help="split to tokenise (default: train)")
     tok.add_argument("--seed", type=int, default=0, help="seed of the crop offsets (default 0)")
-    tok.add_argument("--batch-size", type=int, default=16, help="clips per encoder batch")
+    tok.add_argument(
+        "--batch-size", type=positive_int, default=16, help="clips per encoder batch"
+    )
     tok.add_argument("--no-progress", action="store_true", help="no progress bar")
     tok.set_defaults(func=run_tokenize)
 
@@ -103,12 +108,19 @@ def run_train(args: argparse.Namespace) -> int:
             cfg = tokenizer_config.apply_overrides(cfg, ["data.ratio=1:0"])
             print("no --synthetic data given: training on real data only (ratio 1:0)")
     check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
-    out = driver.train(cfg, args.workdir, args.data, args.synthetic, init_from=args.init_from)
+    out = driver.train(
+        cfg, args.workdir, args.data, args.synthetic, init_from=args.init_from, strict=args.strict
+    )
     last = out["last"]
     print(
         f"trained to step {out['steps']} in {args.workdir}"
         + (f" ({out['resumed_from']})" if out["resumed_from"] else "")
     )
+    if out["skipped"]:
+        print(
+            f"skipped {out['skipped']} listed clips (missing, broken or shorter than the "
+            f"{cfg.data.window}-frame window; listed under 'clips' in {args.workdir / 'run.json'})"
+        )
     if last:
         print(
             f"loss {last['loss']:.4f}  recon {last['recon_loss']:.4f}  "

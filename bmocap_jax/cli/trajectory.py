@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from bmocap_jax import fileio
-from bmocap_jax.cli.arguments import check_resume
+from bmocap_jax.cli.arguments import add_strict_argument, check_resume, positive_int
 from bmocap_jax.configs import trajectory as trajectory_config
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.stages import trajectory as driver
@@ -37,9 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="override a config field, e.g. --set model.depth=6 (repeatable)")
-    train.add_argument("--steps", type=int, default=None, help="shorthand for --set run.steps=N")
+    train.add_argument(
+        "--steps", type=positive_int, default=None, help="shorthand for --set run.steps=N (N >= 1)"
+    )
     train.add_argument("--seed", type=int, default=None, help="shorthand for --set run.seed=S")
     train.add_argument("--resume", action="store_true", help="continue the run in WORKDIR")
+    add_strict_argument(train)
     train.set_defaults(func=run_train)
 
     ev = cmds.add_parser(
@@ -92,12 +95,18 @@ def run_train(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
     check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
     data = args.data if args.data is not None else driver.embedded_data(args.workdir)
-    out = driver.train(cfg, args.workdir, data)
+    out = driver.train(cfg, args.workdir, data, strict=args.strict)
     last = out["last"]
     print(
         f"trained to step {out['steps']} in {args.workdir}"
         + (f" ({out['resumed_from']})" if out["resumed_from"] else "")
     )
+    if out["skipped"]:
+        print(
+            f"skipped {out['skipped']} listed clips (missing, broken or shorter than "
+            f"data.min_clip = {max(cfg.data.min_clip, 2)} rows; listed under 'clips' in "
+            f"{args.workdir / 'run.json'})"
+        )
     if last:
         print(
             f"loss {last['loss']:.4f}  feature {last['feature_loss']:.4f}  "

@@ -5,7 +5,23 @@ from __future__ import annotations
 
 import dataclasses
 
-from bmocap_jax.configs.base import apply_overrides, from_dict, load_config, to_dict
+from bmocap_jax.configs.base import (
+    BELOW_ONE,
+    NON_EMPTY,
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    POSITIVE_INT,
+    Relation,
+    apply_overrides,
+    at_least,
+    constraints,
+    from_dict,
+    load_config,
+    one_of,
+    register_kind,
+    to_dict,
+)
 
 __all__ = [
     "EvaluatorModelConfig",
@@ -21,6 +37,12 @@ __all__ = [
 ]
 
 
+@constraints(
+    dim_pose=at_least(5), dim_word=POSITIVE_INT, dim_pos_ohot=POSITIVE_INT,
+    dim_movement_enc_hidden=POSITIVE_INT, dim_movement_latent=POSITIVE_INT,
+    dim_text_hidden=POSITIVE_INT, dim_motion_hidden=POSITIVE_INT, dim_coemb_hidden=POSITIVE_INT,
+    unit_length=POSITIVE_INT,
+)
 @dataclasses.dataclass(frozen=True)
 class EvaluatorModelConfig:
     """Sizes of the three evaluator networks (official values by default)."""
@@ -36,6 +58,21 @@ class EvaluatorModelConfig:
     unit_length: int = 4  # frames per movement step (two stride-2 convolutions)
 
 
+@constraints(
+    Relation(
+        ("min_motion_len", "max_motion_len"), lambda a, b: a < b,
+        "{min_motion_len} < {max_motion_len}",
+    ),
+    text=one_of("glove", "vocab"), min_word_count=NON_NEGATIVE_INT, max_text_len=POSITIVE_INT,
+    min_motion_len=POSITIVE_INT, max_motion_len=POSITIVE_INT, max_motion_length=POSITIVE_INT,
+    feat_bias=POSITIVE, split=NON_EMPTY, val_split=NON_EMPTY,
+    movement_steps=NON_NEGATIVE_INT, movement_batch_size=POSITIVE_INT,
+    movement_window=POSITIVE_INT, movement_lr=NON_NEGATIVE, lambda_sparsity=NON_NEGATIVE,
+    lambda_smooth=NON_NEGATIVE, movement_dropout=BELOW_ONE, steps=NON_NEGATIVE_INT,
+    batch_size=POSITIVE_INT, lr=NON_NEGATIVE, margin=NON_NEGATIVE, grad_clip=POSITIVE,
+    log_every=POSITIVE_INT, eval_every=NON_NEGATIVE_INT, save_every=POSITIVE_INT,
+    eval_batches=NON_NEGATIVE_INT,
+)
 @dataclasses.dataclass(frozen=True)
 class EvaluatorTrainConfig:
     """Training recipe: movement auto-encoder stage, then the contrastive co-embedding stage."""
@@ -74,6 +111,8 @@ class EvaluatorTrainConfig:
     save_every: int = 1000
     eval_batches: int = 8  # validation batches of 32 for the logged val loss / R-precision
 
+
+register_kind("evaluator", EvaluatorTrainConfig)
 
 PAPER = EvaluatorTrainConfig()
 

@@ -9,9 +9,34 @@ from __future__ import annotations
 
 import dataclasses
 
-from bmocap_jax.configs.base import apply_overrides, from_dict, load_config
+from bmocap_jax.configs.base import (
+    BELOW_ONE,
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE_INT,
+    Relation,
+    Rule,
+    apply_overrides,
+    constraints,
+    each,
+    from_dict,
+    load_config,
+    one_of,
+    register_kind,
+)
+
+# generator.steps.corrupt_inputs: a keep rate, or below 0 for one drawn per batch from U(0, 1)
+PKEEP = Rule(lambda v: v == -1 or 0 <= v <= 1, "a probability in [0, 1], or -1 (drawn U(0, 1))")
 
 
+@constraints(
+    Relation(
+        ("embed_dim", "n_head"), lambda e, h: e % h == 0, "{embed_dim} to be a multiple of {n_head}"
+    ),
+    num_codes=POSITIVE_INT, embed_dim=POSITIVE_INT, clip_dim=POSITIVE_INT,
+    block_size=POSITIVE_INT, num_layers=POSITIVE_INT, n_head=POSITIVE_INT, fc_rate=POSITIVE_INT,
+    dropout=BELOW_ONE,
+)
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     num_codes: int = 512  # K of the tokenizer whose tokens the generator reads
@@ -24,6 +49,10 @@ class ModelConfig:
     dropout: float = 0.1
 
 
+@constraints(
+    lr=NON_NEGATIVE, b1=BELOW_ONE, b2=BELOW_ONE, weight_decay=NON_NEGATIVE,
+    milestones=each(NON_NEGATIVE_INT), gamma=NON_NEGATIVE,
+)
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
     lr: float = 1e-4
@@ -34,12 +63,14 @@ class OptimConfig:
     gamma: float = 0.05
 
 
+@constraints(batch_size=POSITIVE_INT, pkeep=PKEEP)
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     batch_size: int = 128
     pkeep: float = 0.5  # share of input tokens kept; the rest become random codes (-1: U(0, 1))
 
 
+@constraints(token_rows=one_of("keep", "reinit"))
 @dataclasses.dataclass(frozen=True)
 class InitConfig:
     # How a pretrained generator's token rows are used when the tokenizer's K differs (or when
@@ -48,6 +79,10 @@ class InitConfig:
     token_rows: str = "reinit"
 
 
+@constraints(
+    steps=POSITIVE_INT, log_every=POSITIVE_INT, checkpoint_every=POSITIVE_INT,
+    eval_every=NON_NEGATIVE_INT, seed=NON_NEGATIVE_INT, devices=NON_NEGATIVE_INT,
+)
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     steps: int = 300_000
@@ -66,6 +101,8 @@ class GeneratorConfig:
     init: InitConfig = InitConfig()
     run: RunConfig = RunConfig()
 
+
+register_kind("generator", GeneratorConfig)
 
 PAPER = GeneratorConfig()
 

@@ -13,9 +13,45 @@ from __future__ import annotations
 
 import dataclasses
 
-from bmocap_jax.configs.base import apply_overrides, from_dict, load_config, to_dict  # noqa: F401
+from bmocap_jax.configs.base import (
+    BELOW_ONE,
+    NON_EMPTY,
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE_INT,
+    PROBABILITY,
+    Rule,
+    apply_overrides,
+    constraints,
+    each,
+    from_dict,
+    load_config,
+    one_of,
+    register_kind,
+    to_dict,  # noqa: F401
+)
+
+# tokenizer.encdec.ACTIVATIONS, tokenizer.losses.RECONSTRUCTION (a test keeps them equal)
+ACTIVATIONS = ("relu", "silu", "gelu")
+RECONSTRUCTIONS = ("l1_smooth", "l2", "l1")
 
 
+def _is_ratio(text: str) -> bool:
+    """'REAL:SYNTHETIC' with non-negative integer parts, not both zero (data.pipelines)."""
+    parts = text.split(":")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        return False
+    return int(parts[0]) + int(parts[1]) > 0
+
+
+RATIO = Rule(_is_ratio, "REAL:SYNTHETIC with non-negative integers, not both 0 (e.g. 1:2)")
+
+
+@constraints(
+    input_dim=POSITIVE_INT, width=POSITIVE_INT, code_dim=POSITIVE_INT, num_codes=POSITIVE_INT,
+    down_t=NON_NEGATIVE_INT, stride_t=POSITIVE_INT, depth=POSITIVE_INT,
+    dilation_growth=POSITIVE_INT, activation=one_of(*ACTIVATIONS),
+)
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     input_dim: int = 263
@@ -29,6 +65,10 @@ class ModelConfig:
     activation: str = "relu"
 
 
+@constraints(
+    mu=PROBABILITY, reset_threshold=NON_NEGATIVE, reset_every=POSITIVE_INT,
+    reset_source=one_of("batch", "random"), chunk_size=POSITIVE_INT,
+)
 @dataclasses.dataclass(frozen=True)
 class QuantizerConfig:
     mu: float = 0.99
@@ -39,6 +79,10 @@ class QuantizerConfig:
     chunk_size: int = 4096  # codes per chunk of the distance computation
 
 
+@constraints(
+    reconstruction=one_of(*RECONSTRUCTIONS), alpha=NON_NEGATIVE, beta=NON_NEGATIVE,
+    real_weight=NON_NEGATIVE, synthetic_weight=NON_NEGATIVE,
+)
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
     reconstruction: str = "l1_smooth"
@@ -48,6 +92,10 @@ class LossConfig:
     synthetic_weight: float = 1.0  # ... and of synthetic windows
 
 
+@constraints(
+    lr=NON_NEGATIVE, b1=BELOW_ONE, b2=BELOW_ONE, weight_decay=NON_NEGATIVE,
+    warmup_steps=NON_NEGATIVE_INT, milestones=each(NON_NEGATIVE_INT), gamma=NON_NEGATIVE,
+)
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
     lr: float = 2e-4
@@ -59,6 +107,10 @@ class OptimConfig:
     gamma: float = 0.05
 
 
+@constraints(
+    window=POSITIVE_INT, batch_size=POSITIVE_INT, ratio=RATIO, split=NON_EMPTY,
+    normalization=one_of("dataset", "evaluator"), synthetic_split=NON_EMPTY,
+)
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     window: int = 64
@@ -71,6 +123,10 @@ class DataConfig:
     synthetic_split: str = "all"
 
 
+@constraints(
+    steps=POSITIVE_INT, log_every=POSITIVE_INT, checkpoint_every=POSITIVE_INT,
+    eval_every=NON_NEGATIVE_INT, seed=NON_NEGATIVE_INT, devices=NON_NEGATIVE_INT,
+)
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     steps: int = 500_000
@@ -90,6 +146,8 @@ class TokenizerConfig:
     data: DataConfig = DataConfig()
     run: RunConfig = RunConfig()
 
+
+register_kind("tokenizer", TokenizerConfig)
 
 PAPER = TokenizerConfig()
 

@@ -7,9 +7,34 @@ from __future__ import annotations
 
 import dataclasses
 
-from bmocap_jax.configs.base import apply_overrides, from_dict, load_config, to_dict  # noqa: F401
+from bmocap_jax.configs.base import (
+    BELOW_ONE,
+    NON_EMPTY,
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    POSITIVE_INT,
+    PROBABILITY,
+    Relation,
+    apply_overrides,
+    constraints,
+    each,
+    from_dict,
+    load_config,
+    one_of,
+    register_kind,
+    to_dict,  # noqa: F401
+)
+
+# synthesis.trajectory.BODY_GROUPS (a test keeps them equal)
+BODY_GROUPS = ("ric", "rot6d", "local_velocity", "foot_contact")
 
 
+@constraints(
+    Relation(("width", "heads"), lambda w, h: w % h == 0, "{width} to be a multiple of {heads}"),
+    width=POSITIVE_INT, depth=POSITIVE_INT, heads=POSITIVE_INT, mlp_dim=POSITIVE_INT,
+    head_hidden=NON_NEGATIVE_INT, dropout=BELOW_ONE, dropped_inputs=each(one_of(*BODY_GROUPS)),
+)
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     width: int = 256
@@ -25,6 +50,10 @@ class ModelConfig:
     dropped_inputs: tuple[str, ...] = ("foot_contact",)
 
 
+@constraints(
+    kind=one_of("l1_smooth", "l1", "l2"), beta=POSITIVE, yaw_weight=NON_NEGATIVE,
+    velocity_weight=NON_NEGATIVE, height_weight=NON_NEGATIVE, trajectory_weight=NON_NEGATIVE,
+)
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
     kind: str = "l1_smooth"  # l1_smooth | l1 | l2, on normalised root features
@@ -35,6 +64,10 @@ class LossConfig:
     trajectory_weight: float = 0.5  # x mean planar position error (m) of the integrated window
 
 
+@constraints(
+    lr=NON_NEGATIVE, b1=BELOW_ONE, b2=BELOW_ONE, weight_decay=NON_NEGATIVE,
+    warmup_steps=NON_NEGATIVE_INT, final_lr_fraction=NON_NEGATIVE, clip_norm=NON_NEGATIVE,
+)
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
     lr: float = 2e-4
@@ -46,6 +79,11 @@ class OptimConfig:
     clip_norm: float = 1.0  # 0: no clipping
 
 
+@constraints(
+    Relation(("min_window", "max_window"), lambda a, b: a <= b, "{min_window} <= {max_window}"),
+    min_window=POSITIVE_INT, max_window=POSITIVE_INT, start_probability=PROBABILITY,
+    min_clip=POSITIVE_INT, batch_size=POSITIVE_INT, split=NON_EMPTY, eval_split=NON_EMPTY,
+)
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     min_window: int = 64  # feature rows; a window's length is uniform in [min, max] ...
@@ -57,6 +95,10 @@ class DataConfig:
     eval_split: str = "test"
 
 
+@constraints(
+    steps=POSITIVE_INT, log_every=POSITIVE_INT, checkpoint_every=POSITIVE_INT,
+    seed=NON_NEGATIVE_INT, devices=NON_NEGATIVE_INT,
+)
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     steps: int = 100_000
@@ -74,6 +116,8 @@ class TrajectoryConfig:
     data: DataConfig = DataConfig()
     run: RunConfig = RunConfig()
 
+
+register_kind("trajectory", TrajectoryConfig)
 
 PAPER = TrajectoryConfig()
 

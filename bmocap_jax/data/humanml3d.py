@@ -83,7 +83,8 @@ class LoadResult:
 def _root(root: str | Path) -> Path:
     root = Path(root)
     if not root.is_dir():
-        raise DataError(f"dataset folder {root} does not exist")
+        what = "is a file" if root.exists() else "does not exist"
+        raise DataError(f"dataset folder {root} {what}; expected a folder in the HumanML3D layout")
     return root
 
 
@@ -151,8 +152,8 @@ def _check_array(
 
 
 def load_npy(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise DataError(f"{path}: file not found")
+    """The array of a .npy file; missing (or a folder), unreadable or pickled is a DataError."""
+    path = fileio.check_file(path)
     try:
         return np.load(path, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001 - any reader failure is a data problem

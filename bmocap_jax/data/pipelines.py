@@ -14,6 +14,7 @@ from collections.abc import Iterator, Sequence
 import grain
 import numpy as np
 
+from bmocap_jax.data.humanml3d import LoadResult
 from bmocap_jax.data.sources import (
     FeatureClips,
     Normalize,
@@ -34,6 +35,40 @@ def parse_ratio(text: str) -> tuple[int, int]:
     if real < 0 or syn < 0 or real + syn == 0:
         raise ConfigError(f"ratio parts must be non-negative and not both zero, got {text!r}")
     return real, syn
+
+
+def clip_report(loaded: LoadResult, root, split: str, *, strict: bool = False) -> dict:
+    """What a split gave a training or synthesis run: {'root', 'split', 'listed', 'used',
+    'skipped': [{'id', 'reason'}], 'summary'}, for its run record. Skipped clips are never
+    silent: with `strict` any skipped clip is a DataError naming the first few and why."""
+    skipped = [{"id": p.id, "reason": p.reason} for p in loaded.problems]
+    where = f"{root} [{split}]"
+    if strict and skipped:
+        first = "; ".join(f"{s['id']}: {s['reason']}" for s in skipped[:3])
+        more = f" (and {len(skipped) - 3} more)" if len(skipped) > 3 else ""
+        raise DataError(
+            f"{where}: --strict: {len(skipped)} of {len(skipped) + len(loaded.clips)} listed "
+            f"clips cannot be used: {first}{more}"
+        )
+    return {
+        "root": str(root),
+        "split": split,
+        "listed": len(loaded.clips) + len(skipped),
+        "used": len(loaded.clips),
+        "skipped": skipped,
+        "summary": loaded.summary(),
+    }
+
+
+def skip_message(report: dict, record: str) -> str | None:
+    """The one line a command prints when `clip_report` skipped clips (None when it did not)."""
+    if not report["skipped"]:
+        return None
+    return (
+        f"{report['root']} [{report['split']}]: skipped {len(report['skipped'])} of "
+        f"{report['listed']} listed clips ({report['summary']}); the list is in {record} "
+        "(--strict refuses such data)"
+    )
 
 
 def window_dataset(

@@ -7,7 +7,6 @@ the folder layout: docs/evaluation.md ("Official weights").
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -281,34 +280,60 @@ def save_evaluator(
 
 
 def read_evaluator(path: str | Path) -> EvaluatorFiles:
-    """Read an evaluator folder written by `save_evaluator`."""
+    """Read an evaluator folder written by `save_evaluator`; a missing, damaged or mismatched
+    file is a DataError naming it."""
+    from bmocap_jax.infra.checkpointing import describe_folder
+
     path = Path(path)
     meta_path = path / "evaluator.json"
-    if not meta_path.is_file():
+    if meta_path.exists():
+        fileio.check_file(meta_path, "an evaluator folder's description")
+    else:
+        if path.is_file():
+            what = "is a file, expected an evaluator folder"
+        elif not path.exists():
+            what = "does not exist"
+        else:
+            other = describe_folder(path)
+            what = (f"this is {other}, not an evaluator folder" if other
+                    else "not an evaluator folder (no evaluator.json)")
         raise DataError(
-            f"{path}: not an evaluator folder (no evaluator.json). "
-            "Convert the official weights with "
+            f"{path}: {what}. Convert the official weights with "
             "`bmocap evaluator convert` or train one with `bmocap evaluator train`."
         )
-    meta = json.loads(meta_path.read_text())
-    if meta.get("format") != FORMAT or int(meta.get("version", 0)) > VERSION:
+    meta = fileio.read_json(meta_path, "the evaluator's description")
+    if not isinstance(meta, dict):
+        raise DataError(f"{meta_path}: holds a {type(meta).__name__}, expected a JSON object")
+    if meta.get("format") != FORMAT or _version(meta) > VERSION:
         raise DataError(
             f"{meta_path}: format {meta.get('format')!r} v{meta.get('version')} is not "
             f"{FORMAT} v<={VERSION}"
         )
+    if not isinstance(meta.get("model"), dict):
+        raise DataError(f"{meta_path}: no 'model' object (the evaluator's sizes)")
     model = model_config_from_dict(meta["model"])
     params = unflatten(_load_tensors(path / "params.safetensors"))
-    words = (
-        json.loads((path / "vocab.json").read_text()) if (path / "vocab.json").is_file() else None
-    )
-    if words is None:
-        raise DataError(f"{path / 'vocab.json'}: file not found (an evaluator folder needs it)")
-    vectors = _load_tensors(path / "text.safetensors")["word_vectors"]
+    words = fileio.read_json(path / "vocab.json", "an evaluator folder needs it")
+    if not isinstance(words, list) or not all(isinstance(w, str) for w in words):
+        raise DataError(f"{path / 'vocab.json'}: expected a JSON list of words")
+    vectors = _load_tensors(path / "text.safetensors")
+    if "word_vectors" not in vectors:
+        raise DataError(f"{path / 'text.safetensors'}: no 'word_vectors' tensor")
+    vectors = vectors["word_vectors"]
     mean = std = None
     if meta.get("normalizer"):
         stats = _load_tensors(path / "normalizer.safetensors")
+        if not {"mean", "std"} <= set(stats):
+            raise DataError(f"{path / 'normalizer.safetensors'}: expected 'mean' and 'std'")
         mean, std = stats["mean"], stats["std"]
     return EvaluatorFiles(params, model, Vocabulary(tuple(words)), vectors, mean, std, meta)
+
+
+def _version(meta: dict) -> int:
+    try:
+        return int(meta.get("version", 0))
+    except (TypeError, ValueError):
+        return VERSION + 1  # unreadable: reported as not this format
 
 
 def load_evaluator(path: str | Path) -> Evaluator:
@@ -320,6 +345,14 @@ def load_evaluator(path: str | Path) -> Evaluator:
     ).is_file():
         path = path / "evaluator"  # a training workdir
     files = read_evaluator(path)
+    meta = files.meta
+    text = meta.get("text") if isinstance(meta.get("text"), dict) else {}
+    try:
+        max_text_len = int(text.get("max_text_len", MAX_TEXT_LEN))
+        max_motion_length = int(meta.get("max_motion_length", MAX_MOTION_LENGTH))
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{path / 'evaluator.json'}: max_text_len / max_motion_length are not "
+                        f"integers ({exc})") from exc
     return Evaluator(
         model=model_from_config(files.model),
         params=jax.tree.map(jnp.asarray, files.params),
@@ -327,9 +360,9 @@ def load_evaluator(path: str | Path) -> Evaluator:
         word_vectors=np.asarray(files.word_vectors, np.float32),
         mean=files.mean,
         std=files.std,
-        max_text_len=int(files.meta.get("text", {}).get("max_text_len", MAX_TEXT_LEN)),
-        max_motion_length=int(files.meta.get("max_motion_length", MAX_MOTION_LENGTH)),
-        meta=files.meta,
+        max_text_len=max_text_len,
+        max_motion_length=max_motion_length,
+        meta=meta,
     )
 
 

@@ -1,7 +1,9 @@
 """The `import-bvh` stage: BVH files or folders -> a HumanML3D-layout dataset with a report.
 
-Each file is imported on its own (a failing one is reported and skipped); splits, groups,
-report.json and report.md are merged into what the dataset folder already holds.
+Each file is imported on its own: a failing one (any error, not only a malformed file) is
+listed with its reason and skipped, never stopping the others. Splits, groups, report.json and
+report.md are merged into what the dataset folder already holds, and written whatever happens
+(also when every file fails, or the run is interrupted, for the clips done so far).
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from tqdm import tqdm
 from bmocap_jax import fileio
 from bmocap_jax.data import bvh
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.errors import DataError
+from bmocap_jax.data.bvh.limits import positive_finite
+from bmocap_jax.errors import BmocapError, DataError
 
 RAW_JOINTS_DIR = "joints"  # as HumanML3D: mapped joints at 20 fps before processing
 REPORT_JSON = "report.json"
@@ -116,13 +119,18 @@ def import_bvh_files(
     split: str = "all",
     fps: float = bvh.TARGET_FPS,
     mode: str = "reference",
+    limits: bvh.BvhLimits | None = None,
     progress: bool = True,
 ) -> dict:
     """Import every BVH file of `inputs` into the dataset folder `out`; returns the run summary.
 
     The summary (also report.json's "last_run") counts imported and failed clips, source frames
-    and seconds. Raises DataError when no file could be imported.
+    and seconds. `limits` bounds each file (`data.bvh.BvhLimits`; a file beyond them fails on
+    its own). The reports are written even when no file could be imported, which then raises
+    DataError; an interruption (Ctrl-C) writes the split and reports of the clips done so far.
     """
+    fps = positive_finite(fps, "fps")
+    limits = limits or bvh.DEFAULT_LIMITS
     files = find_bvh_files(inputs)
     ids = clip_ids(files)
     texts = read_caption_file(captions) if captions else {}
@@ -134,54 +142,73 @@ def import_bvh_files(
     frames = 0
     start = time.perf_counter()
     items = list(zip(files, ids))
-    for path, clip_id in tqdm(items, desc="import-bvh", unit="file", disable=not progress):
-        t0 = time.perf_counter()
-        try:
-            result = bvh.import_bvh(
-                path,
-                joint_map=mapping,
-                skeleton=skeleton,
-                units=units,
-                up=up,
-                fps=fps,
-                positions=positions,
-                mode=mode,
-                name=clip_id,
+    stopped: str | None = None
+    done = 0
+    try:
+        for path, clip_id in tqdm(items, desc="import-bvh", unit="file", disable=not progress):
+            t0 = time.perf_counter()
+            try:
+                result = bvh.import_bvh(
+                    path,
+                    joint_map=mapping,
+                    skeleton=skeleton,
+                    units=units,
+                    up=up,
+                    fps=fps,
+                    positions=positions,
+                    mode=mode,
+                    name=clip_id,
+                    limits=limits,
+                )
+            except BmocapError as exc:
+                failed[str(path)] = str(exc)
+                tqdm.write(f"import-bvh: skipped {path}: {exc}")
+                done += 1
+                continue
+            except Exception as exc:  # noqa: BLE001 - one bad file never stops the others
+                reason = f"{path}: unexpected {type(exc).__name__} while importing: {exc}"
+                failed[str(path)] = reason[:2000]
+                tqdm.write(f"import-bvh: skipped {reason[:500]}")
+                done += 1
+                continue
+            report = result.report
+            caps = [layout.Caption(c) for c in texts.get(clip_id, [])]
+            if texts and not caps:
+                report["warnings"].append("no caption for this clip in the captions file")
+            layout.write_clip(
+                out, clip_id, joints=result.new_joints, features=result.features, captions=caps
             )
-        except DataError as exc:
-            failed[str(path)] = str(exc)
-            tqdm.write(f"import-bvh: skipped {path}: {exc}")
-            continue
-        report = result.report
-        caps = [layout.Caption(c) for c in texts.get(clip_id, [])]
-        if texts and not caps:
-            report["warnings"].append("no caption for this clip in the captions file")
-        layout.write_clip(
-            out, clip_id, joints=result.new_joints, features=result.features, captions=caps
-        )
-        fileio.save_npy(out / RAW_JOINTS_DIR / f"{clip_id}.npy", result.joints)
-        report["captions"] = len(caps)
-        report["group"] = group
-        report["seconds"] = round(time.perf_counter() - t0, 3)
-        reports[clip_id] = report
-        frames += report["source_frames"]
-    elapsed = time.perf_counter() - start
+            fileio.save_npy(out / RAW_JOINTS_DIR / f"{clip_id}.npy", result.joints)
+            report["captions"] = len(caps)
+            report["group"] = group
+            report["seconds"] = round(time.perf_counter() - t0, 3)
+            reports[clip_id] = report
+            frames += report["source_frames"]
+            done += 1
+    except BaseException as exc:
+        stopped = f"stopped after {done} of {len(items)} files by {type(exc).__name__}"
+        raise
+    finally:
+        elapsed = time.perf_counter() - start
+        summary = {
+            "clips": len(reports),
+            "failed": len(failed),
+            "source_frames": frames,
+            "seconds": round(elapsed, 2),
+            "source_frames_per_second": round(frames / max(elapsed, 1e-9), 1),
+            "captions_without_clip": sorted(set(texts) - set(reports)),
+            "split": split,
+        }
+        if stopped:
+            summary["stopped"] = stopped
+        if reports:
+            _write_layout(out, split, list(reports), group)
+        _write_reports(out, reports, failed, summary)
     if not reports:
         raise DataError(
             f"no clip imported ({len(failed)} failed); "
-            f"first error: {next(iter(failed.values()), '')}"
+            f"first error: {next(iter(failed.values()), '')}; see {out / REPORT_MD}"
         )
-    _write_layout(out, split, list(reports), group)
-    summary = {
-        "clips": len(reports),
-        "failed": len(failed),
-        "source_frames": frames,
-        "seconds": round(elapsed, 2),
-        "source_frames_per_second": round(frames / max(elapsed, 1e-9), 1),
-        "captions_without_clip": sorted(set(texts) - set(reports)),
-        "split": split,
-    }
-    _write_reports(out, reports, failed, summary)
     return summary
 
 
@@ -219,6 +246,8 @@ def report_markdown(clips: dict[str, dict], failed: dict[str, str], summary: dic
         f"{summary['source_frames']} source frames in {summary['seconds']} s "
         f"({summary['source_frames_per_second']} frames/s). Split file: `{summary['split']}.txt`."
     )
+    if summary.get("stopped"):
+        lines += ["", f"**The run did not finish: {summary['stopped']}.**"]
     lines += [
         "",
         "| id | file | skeleton | source frames | fps | duration (s) | frames @20fps | units "

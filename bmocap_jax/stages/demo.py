@@ -30,8 +30,10 @@ class DemoContext:
     seed: int
     data: Path | None = None  # a real HumanML3D folder to use instead of the embedded dataset
     shared: Path | None = None  # the shared real samples, when present
+    inputs: dict = dataclasses.field(default_factory=dict)  # find_inputs: what was found
     evaluator: Path | None = None  # a trained evaluator, once the evaluator stage has run
     synthetic: Path | None = None  # the synthetic dataset, once synthesis has run
+    text_features: Path | None = None  # the hashed text-feature cache, once made
     trajectory: Path | None = None  # the trajectory model, once trained
     prior: object = None  # the pose prior used
     coverage_markdown: str = ""
@@ -43,10 +45,22 @@ class DemoContext:
         return p
 
 
+SHARED_ENV = "BMOCAP_SHARED_DATA"
+SAMPLES_HINT = (
+    "put HumanML3D clips 000000 and 012314 (new_joints/, new_joint_vecs/, Mean.npy, Std.npy; "
+    "from EricGuo5513/HumanML3D) in SHARED/humanml3d_samples, with SHARED = ../shared/data "
+    f"beside the checkout or ${SHARED_ENV}"
+)
+PRIOR_HINT = (
+    "put jointAngleModel_v2.mat and staticPose.mat (Akhter & Black, CVPR 2015; the authors' "
+    "release) in SHARED/pose_prior, or in a folder named by $BMOCAP_POSE_PRIOR_DIR"
+)
+
+
 def _find_shared_samples() -> Path | None:
     import os
 
-    env = os.environ.get("BMOCAP_SHARED_DATA")
+    env = os.environ.get(SHARED_ENV)
     candidates = [Path(env)] if env else []
     here = Path(__file__).resolve()
     candidates += [p.parent / "shared" / "data" for p in here.parents]
@@ -54,6 +68,59 @@ def _find_shared_samples() -> Path | None:
         if (c / "humanml3d_samples" / "new_joint_vecs").is_dir():
             return c
     return None
+
+
+def find_inputs(shared: Path | None) -> dict:
+    """Which real inputs the demo found: the HumanML3D samples and the Akhter & Black prior,
+    each with where it is (or None) and, when absent, what that changes and how to supply it."""
+    import os
+
+    from bmocap_jax.stages import pose_prior
+
+    samples = None if shared is None else shared / "humanml3d_samples"
+    prior_dir, prior_from = None, None
+    candidates = []
+    if shared is not None:
+        candidates.append((shared / "pose_prior", "the shared data"))
+    if os.environ.get(pose_prior.ENV_VAR):
+        candidates.append((Path(os.environ[pose_prior.ENV_VAR]), f"${pose_prior.ENV_VAR}"))
+    for folder, source in candidates:
+        files = (folder / pose_prior.MODEL_FILE, folder / pose_prior.STATIC_FILE)
+        if all(f.is_file() for f in files):
+            prior_dir, prior_from = folder, source
+            break
+    return {
+        "humanml3d_samples": {
+            "found": samples is not None and samples.is_dir(),
+            "path": None if samples is None else str(samples),
+            "without": "no codec round trip on real HumanML3D clips and no prior check of real "
+            "frames (those rows are left out)",
+            "how": SAMPLES_HINT,
+        },
+        "pose_prior": {
+            "found": prior_dir is not None,
+            "path": None if prior_dir is None else str(prior_dir),
+            "source": prior_from,
+            "without": "the built-in coarse cone prior replaces the Akhter & Black model: the "
+            "synthesis retention, the coverage table and the synthetic data the second "
+            "tokenizer learns from are NOT the paper's pipeline",
+            "how": PRIOR_HINT,
+        },
+    }
+
+
+def describe_inputs(inputs: dict) -> list[str]:
+    """One line per input: found where, or missing, what that changes and how to supply it."""
+    names = {"humanml3d_samples": "HumanML3D samples", "pose_prior": "Akhter & Black pose prior"}
+    lines = []
+    for key, name in names.items():
+        entry = inputs[key]
+        if entry["found"]:
+            lines.append(f"- {name}: found ({entry['path']})")
+        else:
+            lines.append(f"- {name}: **missing**. Without it: {entry['without']}. "
+                         f"To supply it: {entry['how']}.")
+    return lines
 
 
 # --------------------------------------------------------------------------------------------
@@ -193,6 +260,10 @@ def _sizes(ctx: DemoContext) -> dict:
             "multiplier": 0.5,
             "generations": 3,
             "clips": 28,
+            "generator": {"steps": 12, "repeats": 0, "prefix_frames": 16, "overrides": [
+                "model.embed_dim=32", "model.num_layers=1", "model.n_head=2",
+                "data.batch_size=8",
+            ]},
             "tokenizer_overrides": [
                 "model.width=32",
                 "model.code_dim=32",
@@ -215,23 +286,23 @@ def _sizes(ctx: DemoContext) -> dict:
         "multiplier": 2.0,
         "generations": 11,
         "clips": 280,
+        "generator": {"steps": 900, "repeats": 5, "prefix_frames": 40, "overrides": []},
         "tokenizer_overrides": [],
         "trajectory_overrides": [],
     }
 
 
 def _prior(ctx: DemoContext):
+    """The Akhter & Black prior find_inputs located; else the fallback, said loudly (the start
+    of the run and the summary's Inputs section say it too)."""
     from bmocap_jax.stages import pose_prior
 
-    if ctx.shared is not None and (ctx.shared / "pose_prior" / "jointAngleModel_v2.mat").is_file():
-        return pose_prior.load_pose_prior(ctx.shared / "pose_prior")
-    try:
-        return pose_prior.load_pose_prior()  # $BMOCAP_POSE_PRIOR_DIR
-    except Exception:  # noqa: BLE001 - the demo says which prior it uses
-        print(
-            "   note: Akhter & Black prior files not found; using the built-in fallback cone prior"
-        )
-        return pose_prior.fallback_prior()
+    entry = ctx.inputs["pose_prior"]
+    if entry["found"]:
+        return pose_prior.load_pose_prior(entry["path"])
+    print("   WARNING: the Akhter & Black prior was not found; the built-in coarse cone prior is "
+          "used instead, so the synthesis numbers are not the pipeline's (see Inputs above)")
+    return pose_prior.fallback_prior()
 
 
 def stage_prior(ctx: DemoContext) -> dict:
@@ -433,6 +504,93 @@ def stage_tokenizer_mixed(ctx: DemoContext) -> dict:
     return _train_tokenizer(ctx, "real_plus_synthetic", ctx.synthetic, "1:2")
 
 
+def _metric(entry: dict | None) -> dict | None:
+    return None if entry is None else {"mean": entry["mean"], "ci95": entry["ci95"]}
+
+
+def _train_generator(ctx: DemoContext, name: str) -> dict:
+    """Re-tokenize the train split with tokenizer `name`, train a small generator on those
+    tokens (best-FID validation on the val split when the evaluator exists), then the
+    generation benchmark on the test split, one sample and one continuation of a test clip."""
+    from bmocap_jax.configs import generator as generator_config
+    from bmocap_jax.generator.text import HashedTextEncoder
+    from bmocap_jax.stages import continuation, generate, text_features
+    from bmocap_jax.stages import generator as driver
+    from bmocap_jax.stages import tokenizer as tokenizer_stage
+
+    sizes = _sizes(ctx)["generator"]
+    encoder = HashedTextEncoder()
+    if ctx.text_features is None:
+        ctx.text_features = ctx.out / "text_features"
+        text_features.write_text_features(ctx.data, ctx.text_features, encoder, progress=False)
+    tokenizer = tokenizer_stage.load_tokenizer(ctx.out / "tokenizers" / name)
+    folder = ctx.out / "generators" / name
+    tokens = tokenizer_stage.tokenize_dataset(
+        tokenizer, ctx.data, folder / "tokens", seed=ctx.seed, progress=False
+    )
+    steps = sizes["steps"]
+    cfg = generator_config.get_config("cpu_small", [
+        f"model.num_codes={tokenizer.num_codes}", f"run.steps={steps}", f"run.seed={ctx.seed}",
+        f"run.checkpoint_every={steps}", f"run.eval_every={max(steps // 3, 1)}",
+        f"optim.milestones=[{int(steps * 0.8)}]", *sizes["overrides"],
+    ])
+    evaluator = None
+    validate = None
+    if ctx.evaluator is not None:
+        from bmocap_jax.interop.t2m_evaluator import load_evaluator
+
+        evaluator = load_evaluator(ctx.evaluator)
+        validate = generate.fid_validation(
+            tokenizer, encoder, evaluator, ctx.data, "val", batch_size=8, seed=ctx.seed
+        )
+    run = driver.train(cfg, folder / "workdir", folder / "tokens", ctx.text_features,
+                       validate=validate, progress=True)
+    checkpoint = "best_fid" if validate is not None else "latest"
+    generator = generate.load_generator_source(folder / "workdir", checkpoint=checkpoint)
+    out = {
+        "tokenizer": name, "clips_tokenized": tokens.get("clips"), "steps": steps,
+        "checkpoint": generator.meta["checkpoint"], "train_loss": run["last"].get("loss"),
+        "train_accuracy": run["last"].get("accuracy"),
+    }
+    if evaluator is not None and sizes["repeats"]:
+        res = generate.evaluate_generator(
+            generator, tokenizer, encoder, evaluator, ctx.data, "test",
+            repeats=sizes["repeats"], seed=ctx.seed,
+        )
+        keys = ("fid", "r_precision_top1", "r_precision_top3", "mm_dist", "diversity")
+        out["test"] = {k: _metric(res["pred"].get(k)) for k in keys}
+        out["real"] = {k: _metric(res["gt"].get(k)) for k in keys if k != "fid"}
+    test = layout.load_split(ctx.data, "test", captions=True, min_frames=48).clips
+    clip = next(c for c in test if c.captions)
+    sample = generate.generate(
+        generator, tokenizer, encoder, [clip.captions[0].text], 1, ctx.seed, False,
+        folder / "samples", bvh_files=False, gifs=not ctx.quick, gif_stride=2, overwrite=True,
+    )
+    out["sample"] = {"prompt": clip.captions[0].text, "frames": sample["samples"][0]["frames"]}
+    cont = continuation.continue_motion(
+        generator, tokenizer, encoder, ctx.data / layout.FEATURES_DIR / f"{clip.id}.npy",
+        sizes["prefix_frames"], n=1, seed=ctx.seed, out=folder / "continued",
+        bvh_files=False, gifs=not ctx.quick, gif_stride=2, overwrite=True,
+    )
+    out["continuation"] = {
+        "clip": clip.id, "prefix_frames": cont["prefix_frames"],
+        "new_frames": cont["samples"][0]["new_frames"],
+        "seam_jump_m_s": cont["samples"][0]["seam_jump_m_s"],
+        "real_seam_jump_m_s": cont["real_seam_jump_m_s"],
+    }
+    return out
+
+
+def stage_generator_real(ctx: DemoContext) -> dict:
+    """A generator trained on the real-only tokenizer's tokens."""
+    return _train_generator(ctx, "real_only")
+
+
+def stage_generator_mixed(ctx: DemoContext) -> dict:
+    """The same generator on the real + synthetic tokenizer's tokens (the paper's comparison)."""
+    return _train_generator(ctx, "real_plus_synthetic")
+
+
 STAGES: list[tuple[str, Callable[[DemoContext], dict]]] = [
     ("dataset", stage_dataset),
     ("codec", stage_codec),
@@ -446,6 +604,8 @@ STAGES: list[tuple[str, Callable[[DemoContext], dict]]] = [
     ("evaluator", stage_evaluator),
     ("tokenizer_real_only", stage_tokenizer_real),
     ("tokenizer_real_plus_synthetic", stage_tokenizer_mixed),
+    ("generator_real_only", stage_generator_real),
+    ("generator_real_plus_synthetic", stage_generator_mixed),
 ]
 
 
@@ -458,6 +618,8 @@ def _fmt(value, digits: int = 3) -> str:
 def _summary_tables(ctx: DemoContext) -> list[str]:
     r = ctx.results
     lines: list[str] = []
+    if ctx.inputs:
+        lines += ["## Inputs", ""] + describe_inputs(ctx.inputs) + [""]
     if "dataset" in r:
         d = r["dataset"]
         lines += [
@@ -477,6 +639,8 @@ def _summary_tables(ctx: DemoContext) -> list[str]:
         for k, v in r["codec"].items():
             if k.startswith("real_"):
                 lines.append(f"| {k[5:]} | {v['decode_error_m']:.1e} | {v['reencode_error']:.1e} |")
+        if not any(k.startswith("real_") for k in r["codec"]):
+            lines.append("| (none: the HumanML3D samples are missing, see Inputs) | - | - |")
         lines += [
             "",
             "corrected mode, FK of rot6d vs ric: "
@@ -543,11 +707,55 @@ def _summary_tables(ctx: DemoContext) -> list[str]:
                 f"{_fmt(te.get('r_precision_top1', '-'))} |"
             )
         lines.append("")
+    lines += _generator_table(r)
     figs = sorted(
         str(p.relative_to(ctx.out)) for p in ctx.out.rglob("*") if p.suffix in (".png", ".gif")
     )
     lines += ["## Figures", ""] + [f"- `{f}`" for f in figs] + [""]
     return lines
+
+
+def _ci(entry: dict | None) -> str:
+    if not entry:
+        return "-"
+    return f"{entry['mean']:.3f} ± {entry['ci95']:.3f}"
+
+
+def _generator_table(r: dict) -> list[str]:
+    gens = [(k[10:], v) for k, v in r.items() if k.startswith("generator_")]
+    if not gens:
+        return []
+    lines = [
+        "## Generators: fine-tuned on each tokenizer's tokens",
+        "",
+        "Text-to-motion on the test split (T2M-GPT's protocol: categorical samples, new each "
+        "repeat; mean ± 95% interval), and one continuation of a test clip: the joint velocity "
+        "jump at the seam against the real clip's at that frame.",
+        "",
+        "| tokens of | checkpoint | FID | R-precision top-1 | top-3 | MM-Dist | Diversity | "
+        "seam jump (m/s) | real jump (m/s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    real = None
+    for name, v in gens:
+        t, c = v.get("test", {}), v["continuation"]
+        real = v.get("real") or real
+        lines.append(
+            f"| {name} | {v['checkpoint']} | {_ci(t.get('fid'))} | "
+            f"{_ci(t.get('r_precision_top1'))} | {_ci(t.get('r_precision_top3'))} | "
+            f"{_ci(t.get('mm_dist'))} | {_ci(t.get('diversity'))} | "
+            f"{_fmt(c['seam_jump_m_s'])} | {_fmt(c['real_seam_jump_m_s'])} |"
+        )
+    if real:
+        lines.append(
+            f"| real motion | - | - | {_ci(real.get('r_precision_top1'))} | "
+            f"{_ci(real.get('r_precision_top3'))} | {_ci(real.get('mm_dist'))} | "
+            f"{_ci(real.get('diversity'))} | - | - |"
+        )
+    if not any("test" in v for _, v in gens):
+        lines += ["", "(quick mode trains no evaluator: no generation metrics, only the "
+                  "pipeline running end to end)"]
+    return lines + [""]
 
 
 def write_summary(ctx: DemoContext, timings: dict) -> Path:
@@ -569,11 +777,21 @@ def write_summary(ctx: DemoContext, timings: dict) -> Path:
     return path
 
 
-def run_demo(out: Path, quick: bool, seed: int = 0, data: Path | None = None) -> DemoContext:
-    ctx = DemoContext(out=out, quick=quick, seed=seed, data=data, shared=_find_shared_samples())
+def run_demo(
+    out: Path, quick: bool, seed: int = 0, data: Path | None = None, shared: bool = True
+) -> DemoContext:
+    """Run every stage; `shared=False` ignores the shared real data (a fresh machine's run)."""
+    found = _find_shared_samples() if shared else None
+    ctx = DemoContext(out=out, quick=quick, seed=seed, data=data, shared=found)
+    ctx.inputs = find_inputs(found)
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
     print(f"bmocap demo: writing to {out.resolve()}")
+    print("inputs:")
+    for line in describe_inputs(ctx.inputs):
+        print("  " + line.replace("**", ""))
+    ctx.results["inputs"] = {k: {"found": v["found"], "path": v["path"]}
+                             for k, v in ctx.inputs.items()}
     for name, stage in STAGES:
         t0 = time.perf_counter()
         print(f"== {name}")

@@ -235,6 +235,10 @@ def train(
     start = ckpt.latest_step()
     if start is not None:
         saved = ckpt.read_config(start)
+        if "generator" not in saved:
+            ckpt.close()
+            what = checkpointing.describe_folder(workdir) or "not a generator run"
+            raise DataError(f"{workdir}: {what}, not a generator run; choose another --workdir")
         config_base.check_same_model(saved["generator"], cfg, str(workdir))
         if saved.get("tokenizer_hash") != tokenizer_hash:
             raise DataError(

@@ -6,7 +6,10 @@ docs/synthesis.md#bmocap-synth-the-synthetic-dataset.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +17,8 @@ import numpy as np
 from bmocap_jax import fileio, rng
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.errors import DataError
+from bmocap_jax.data import pipelines as data_pipelines
+from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.normalization import group_averaged_stats
 from bmocap_jax.infra.logging import library_versions
 from bmocap_jax.synthesis import pipeline
@@ -37,6 +41,68 @@ def shard_manifest(out: Path, shard: int) -> Path:
     return out / SHARDS_DIR / f"{shard:05d}.json"
 
 
+def check_config(cfg: SynthConfig) -> None:
+    """Refuse settings that would write a wrong dataset (the flags are checked when parsed; this
+    catches --set and library callers)."""
+    multiplier = cfg.synthesis.multiplier
+    if not (math.isfinite(multiplier) and multiplier > 0):
+        raise ConfigError(
+            f"synthesis.multiplier (--multiplier) must be a finite number > 0, got {multiplier}"
+        )
+    if cfg.shard_clips < 1:
+        raise ConfigError(f"shard_clips (--shard-clips) must be at least 1, got {cfg.shard_clips}")
+    if cfg.synthesis.frames < 2:
+        raise ConfigError(f"synthesis.frames must be at least 2, got {cfg.synthesis.frames}")
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _file_record(out: Path, rel: str) -> dict:
+    path = out / rel
+    return {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+
+
+def shard_files(shard: int, ids: list[str]) -> list[str]:
+    """The files (relative to OUT) that a shard writes."""
+    rels = [f"{folder}/{i}.npy" for i in ids for folder in (layout.FEATURES_DIR, layout.JOINTS_DIR)]
+    return rels + [f"{PROVENANCE_DIR}/{shard:05d}.npz"]
+
+
+def shard_damage(out: Path, shard: int, sources: list[str]) -> str | None:
+    """Why the finished shard `shard` cannot be kept (None when its manifest and every file it
+    lists are there, with the recorded size and hash); a shard made from other source clips than
+    `sources` is a DataError (the source split changed since)."""
+    path = shard_manifest(out, shard)
+    try:
+        manifest = json.loads(path.read_text())
+        ids, recorded = list(manifest["ids"]), manifest.get("files")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return f"its manifest {path} is unreadable ({type(exc).__name__})"
+    if manifest.get("sources") != sources:
+        raise DataError(
+            f"{path}: shard {shard} was made from source clips {manifest.get('sources')}, but the "
+            f"source split now gives {sources} (the source changed since); use another OUT"
+        )
+    if recorded is None:  # a manifest without sizes and hashes: the files its ids name
+        recorded = {rel: {} for rel in shard_files(shard, ids)}
+    for rel, want in recorded.items():
+        file = out / rel
+        if not file.is_file():
+            return f"{rel} is missing"
+        size = file.stat().st_size
+        if "bytes" in want and size != want["bytes"]:
+            return f"{rel} has {size} bytes, {want['bytes']} recorded"
+        if "sha256" in want and _sha256(file) != want["sha256"]:
+            return f"{rel} differs from its recorded sha256"
+    return None
+
+
 def _recover_fn(trajectory: Path | None):
     if trajectory is None:
         return None
@@ -57,16 +123,24 @@ def synthesize_dataset(
     trajectory: str | Path | None = None,
     progress: bool = True,
     max_shards: int | None = None,
+    strict: bool = False,
 ) -> dict:
-    """Run (or resume) synthesis from DATA into OUT; returns a summary."""
+    """Run (or resume) synthesis from DATA into OUT; returns a summary.
+
+    Source clips the split lists but synthesis cannot use are printed (a count, on stderr) and
+    listed under `clips` in OUT/provenance.json; with `strict` they are an error. On resume
+    every finished shard is checked (`shard_damage`) and a shard with a missing or damaged file
+    is synthesised again.
+    """
     from tqdm import tqdm
 
+    check_config(cfg)
     data, out = Path(data), Path(out)
     loaded = layout.load_split(data, cfg.split, features=False, joints=True, min_frames=2)
+    report = data_pipelines.clip_report(loaded, data, cfg.split, strict=strict)
     if not loaded.clips:
         raise DataError(f"{data} [{cfg.split}]: no source clips ({loaded.summary()})")
     clips = loaded.clips
-    out.mkdir(parents=True, exist_ok=True)
     config = {"synth": config_base.to_dict(cfg), "source": str(data), "prior": prior.name,
               "trajectory": None if trajectory is None else str(trajectory)}
     previous = out / "provenance.json"
@@ -77,14 +151,29 @@ def synthesize_dataset(
             raise DataError(
                 f"{out} was synthesised with other settings ({'; '.join(changed)}); use another OUT"
             )
-    fileio.write_json(
-        previous, {"config": config, "complete": False, "versions": library_versions()}
-    )
-    recover = _recover_fn(None if trajectory is None else Path(trajectory))
+    message = data_pipelines.skip_message(report, str(previous))
+    if message:
+        print(f"synth source: {message}", file=sys.stderr)
     shards = [
         list(range(i, min(i + cfg.shard_clips, len(clips))))
         for i in range(0, len(clips), cfg.shard_clips)
     ]
+    redone = []
+    finished = [s for s in range(len(shards)) if shard_manifest(out, s).is_file()]
+    for shard in tqdm(finished, desc="verify shards", disable=not progress or not finished):
+        why = shard_damage(out, shard, [clips[i].id for i in shards[shard]])
+        if why is not None:
+            print(f"{out}: shard {shard:05d} is damaged ({why}); synthesising it again",
+                  file=sys.stderr)
+            shard_manifest(out, shard).unlink()
+            redone.append(shard)
+    recover = _recover_fn(None if trajectory is None else Path(trajectory))
+    out.mkdir(parents=True, exist_ok=True)
+    fileio.write_json(
+        previous,
+        {"config": config, "complete": False, "clips": {"source": report},
+         "versions": library_versions()},
+    )
     todo = [s for s in range(len(shards)) if not shard_manifest(out, s).is_file()]
     if max_shards is not None:
         todo = todo[:max_shards]
@@ -122,6 +211,7 @@ def synthesize_dataset(
             {
                 "shard": shard,
                 "ids": ids,
+                "files": {rel: _file_record(out, rel) for rel in shard_files(shard, ids)},
                 "sources": [clips[i].id for i in members],
                 "source_poses": result["source_poses"].tolist(),
                 "population": result["population"].tolist(),
@@ -131,17 +221,28 @@ def synthesize_dataset(
                 "population_per_generation": stats.total_population.tolist(),
             },
         )
-    return finalize(out, len(shards), config, len(clips), sum(c.num_frames for c in clips))
+    return finalize(
+        out, len(shards), config, len(clips), sum(c.num_frames for c in clips), report, redone
+    )
 
 
 def finalize(
-    out: Path, num_shards: int, config: dict, source_clips: int, source_frames: int
+    out: Path,
+    num_shards: int,
+    config: dict,
+    source_clips: int,
+    source_frames: int,
+    report: dict | None = None,
+    redone_shards: list[int] | None = None,
 ) -> dict:
-    """When every shard is complete: split files, Mean/Std and the provenance summary."""
+    """When every shard is complete: split files, Mean/Std and the provenance summary (with
+    `report`, the source clips skipped; `redone_shards`, those found damaged and redone)."""
     manifests = [shard_manifest(out, s) for s in range(num_shards)]
     done = [json.loads(m.read_text()) for m in manifests if m.is_file()]
     summary = {"shards": num_shards, "complete_shards": len(done), "source_clips": source_clips,
-               "source_frames": source_frames, "out": str(out)}
+               "source_frames": source_frames, "out": str(out),
+               "skipped_source_clips": 0 if report is None else len(report["skipped"]),
+               "redone_shards": list(redone_shards or [])}
     if len(done) < num_shards:
         summary["complete"] = False
         return summary
@@ -169,8 +270,8 @@ def finalize(
             "growth_per_generation": (per_gen[1:] / np.maximum(per_gen[:-1], 1)).round(4).tolist(),
         }
     )
-    fileio.write_json(
-        out / "provenance.json",
-        {"config": config, "complete": True, "summary": summary, "versions": library_versions()},
-    )
+    record = {"config": config, "complete": True, "summary": summary}
+    if report is not None:
+        record["clips"] = {"source": report}
+    fileio.write_json(out / "provenance.json", {**record, "versions": library_versions()})
     return summary

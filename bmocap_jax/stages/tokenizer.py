@@ -4,6 +4,7 @@ dataset. The workdir layout and the resume order are in docs/tokenizer.md."""
 from __future__ import annotations
 
 import dataclasses
+import sys
 from functools import lru_cache, partial
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from bmocap_jax.data.sources import FeatureClips
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.normalization import Normalizer
 from bmocap_jax.infra import checkpointing, loop, sharding
-from bmocap_jax.infra.logging import truncate_jsonl, write_run_metadata
+from bmocap_jax.infra.logging import run_metadata, truncate_jsonl
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.tokenizer import steps
 from bmocap_jax.tokenizer.inference import Tokenizer
@@ -46,22 +47,32 @@ def normalizer_for(root: Path, mode: str) -> Normalizer:
 
 
 def load_training_data(
-    real_root: Path, synthetic_root: Path | None, cfg: TokenizerConfig
+    real_root: Path, synthetic_root: Path | None, cfg: TokenizerConfig, strict: bool = False
 ) -> TrainingData:
-    """Clips long enough for a window from the real split and (optionally) the synthetic folder."""
+    """Clips long enough for a window from the real split and (optionally) the synthetic folder.
+
+    `report` holds a `pipelines.clip_report` per source ('real', 'synthetic'): every clip the
+    split lists but training cannot use, with the reason; `strict` makes any such clip an error.
+    """
     window = cfg.data.window
-    real = layout.load_split(real_root, cfg.data.split, min_frames=window)
-    report = {"real": real.summary()}
-    syn_clips = None
     ratio = pipelines.parse_ratio(cfg.data.ratio)
-    if synthetic_root is not None and ratio[1] > 0:
-        syn = layout.load_split(synthetic_root, cfg.data.synthetic_split, min_frames=window)
-        report["synthetic"] = syn.summary()
-        syn_clips = FeatureClips.from_clips(syn.clips, source=1, min_frames=window)
-    elif ratio[1] > 0:
+    if synthetic_root is None and ratio[1] > 0:
         raise ConfigError(
             f"ratio {cfg.data.ratio} needs synthetic data: pass --synthetic DIR (or --ratio 1:0)"
         )
+    real = layout.load_split(real_root, cfg.data.split, min_frames=window)
+    report = {"real": pipelines.clip_report(real, real_root, cfg.data.split, strict=strict)}
+    syn_clips = None
+    if synthetic_root is not None and ratio[1] > 0:
+        split = cfg.data.synthetic_split
+        syn = layout.load_split(synthetic_root, split, min_frames=window)
+        report["synthetic"] = pipelines.clip_report(syn, synthetic_root, split, strict=strict)
+        syn_clips = FeatureClips.from_clips(syn.clips, source=1, min_frames=window)
+        if len(syn_clips) == 0:
+            raise DataError(
+                f"{synthetic_root} [{split}]: no clip with at least {window} frames "
+                f"({syn.summary()})"
+            )
     real_clips = FeatureClips.from_clips(real.clips, source=0, min_frames=window)
     if len(real_clips) == 0 and ratio[0] > 0:
         raise DataError(
@@ -71,6 +82,17 @@ def load_training_data(
     return TrainingData(
         real_clips, syn_clips, normalizer_for(real_root, cfg.data.normalization), report
     )
+
+
+def check_steps(steps: int, start: int | None, workdir: Path) -> None:
+    """run.steps must be at least 1, and not below the step a resumed run is already at."""
+    if steps < 1:
+        raise ConfigError(f"run.steps (--steps) must be at least 1, got {steps}")
+    if start is not None and steps < start:
+        raise ConfigError(
+            f"run.steps (--steps) {steps} is below step {start}, where the run in {workdir} "
+            "already is; give at least that many steps"
+        )
 
 
 def _batch_iterator(data: TrainingData, cfg: TokenizerConfig):
@@ -172,16 +194,25 @@ def train(
     init_from: str | Path | None = None,
     progress: bool = True,
     max_steps: int | None = None,
+    strict: bool = False,
 ) -> dict:
     """Train (or resume) a tokenizer; returns the last logged metrics and run facts.
 
+    Clips the splits list but training cannot use are printed (a count, on stderr) and listed
+    under `clips` in WORKDIR/run.json (the result's `data`, its count `skipped`); with `strict`
+    they are an error.
     `max_steps` stops early (the schedule still follows cfg.run.steps) - used to test resuming.
     """
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    check_steps(cfg.run.steps, None, workdir)
     data = load_training_data(
-        Path(real_root), None if synthetic_root is None else Path(synthetic_root), cfg
+        Path(real_root), None if synthetic_root is None else Path(synthetic_root), cfg, strict
     )
+    for report in data.report.values():
+        message = pipelines.skip_message(report, str(workdir / "run.json"))
+        if message:
+            print(f"tokenizer data: {message}", file=sys.stderr)
+    workdir.mkdir(parents=True, exist_ok=True)
     n_dev = cfg.run.devices or jax.device_count()
     mesh = sharding.make_mesh(n_dev)
     if cfg.data.batch_size % n_dev:
@@ -196,6 +227,7 @@ def train(
     start = ckpt.latest_step()
     data_state = None
     if start is not None:
+        check_steps(cfg.run.steps, start, workdir)
         saved = ckpt.read_config(start)
         config_base.check_same_model(saved, cfg, str(workdir))
         tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)
@@ -217,8 +249,7 @@ def train(
     if data_state is not None:
         iterator.set_state(data_state)
     state = jax.device_put(state, repl)
-    write_run_metadata(
-        workdir,
+    run = run_metadata(
         {
             "tokenizer": config_base.to_dict(cfg),
             "real": str(real_root),
@@ -227,6 +258,7 @@ def train(
         },
         cfg.run.seed,
     )
+    fileio.write_json(workdir / "run.json", {**run, "clips": data.report})
     truncate_jsonl(workdir / LOG, start)
 
     step_fn = _jitted_step(cfg.model, cfg.quantizer, cfg.loss, cfg.optim, cfg.run.seed, n_dev)
@@ -261,6 +293,7 @@ def train(
         "resumed_from": resumed_from,
         "last": last,
         "data": data.report,
+        "skipped": sum(len(r["skipped"]) for r in data.report.values()),
     }
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from collections.abc import Sequence
 from functools import lru_cache, partial
 from pathlib import Path
@@ -24,7 +25,7 @@ from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.features.humanml3d import FEATURE_DIM, LAYOUT
 from bmocap_jax.features.normalization import Normalizer, group_averaged_stats
 from bmocap_jax.infra import checkpointing, loop, sharding
-from bmocap_jax.infra.logging import truncate_jsonl, write_run_metadata
+from bmocap_jax.infra.logging import run_metadata, truncate_jsonl
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.synthesis import trajectory as traj
 from bmocap_jax.synthesis import trajectory_steps as steps
@@ -56,9 +57,13 @@ class TrainingData:
     report: dict
 
 
-def load_training_data(root: Path, cfg: TrajectoryConfig) -> TrainingData:
-    result = layout.load_split(root, cfg.data.split, min_frames=cfg.data.min_clip)
-    clips = FeatureClips.from_clips(result.clips, min_frames=max(cfg.data.min_clip, 2))
+def load_training_data(root: Path, cfg: TrajectoryConfig, strict: bool = False) -> TrainingData:
+    """The split's clips of at least data.min_clip rows; `report['clips']` is the
+    `pipelines.clip_report` of the clips skipped and why (`strict`: any of them is an error)."""
+    min_frames = max(cfg.data.min_clip, 2)
+    result = layout.load_split(root, cfg.data.split, min_frames=min_frames)
+    clips_report = pipelines.clip_report(result, root, cfg.data.split, strict=strict)
+    clips = FeatureClips.from_clips(result.clips, min_frames=min_frames)
     if len(clips) == 0:
         raise DataError(
             f"{root} [{cfg.data.split}]: no clip with at least {cfg.data.min_clip} rows "
@@ -72,6 +77,7 @@ def load_training_data(root: Path, cfg: TrajectoryConfig) -> TrainingData:
             "clips": len(clips),
             "rows": int(sum(f.shape[0] for f in clips.features)),
             "summary": result.summary(),
+            "clips_report": clips_report,
         },
     )
 
@@ -112,6 +118,17 @@ def load_trajectory_model(workdir: str | Path, step: int | None = None) -> Traje
 # Training
 
 
+def _check_steps(total: int, start: int | None, workdir: Path) -> None:
+    """run.steps must be at least 1, and not below the step a resumed run is already at."""
+    if total < 1:
+        raise ConfigError(f"run.steps (--steps) must be at least 1, got {total}")
+    if start is not None and total < start:
+        raise ConfigError(
+            f"run.steps (--steps) {total} is below step {start}, where the run in {workdir} "
+            "already is; give at least that many steps"
+        )
+
+
 @lru_cache(maxsize=4)
 def _jitted_step(model_cfg, loss_cfg, optim_cfg, total_steps: int, seed: int, n_dev: int):
     """The jitted, sharded train step, cached on the frozen configs it depends on (resuming in
@@ -136,15 +153,24 @@ def train(
     *,
     progress: bool = True,
     max_steps: int | None = None,
+    strict: bool = False,
 ) -> dict:
     """Train (or resume, when WORKDIR has checkpoints) a trajectory model; returns run facts.
 
+    Clips the split lists but training cannot use are printed (a count, on stderr) and listed
+    under `clips` in WORKDIR/run.json (the result's `data['clips_report']`, its count
+    `skipped`); with `strict` they are an error.
     `max_steps` stops early (the schedule still follows cfg.run.steps) - used to test resuming.
     """
     steps.check_model_config(cfg.model)
     workdir = Path(workdir)
+    _check_steps(cfg.run.steps, None, workdir)
+    data = load_training_data(Path(data_root), cfg, strict)
+    report = data.report["clips_report"]
+    message = pipelines.skip_message(report, str(workdir / "run.json"))
+    if message:
+        print(f"trajectory data: {message}", file=sys.stderr)
     workdir.mkdir(parents=True, exist_ok=True)
-    data = load_training_data(Path(data_root), cfg)
     n_dev = cfg.run.devices or jax.device_count()
     if cfg.data.batch_size % n_dev:
         raise ConfigError(
@@ -168,6 +194,7 @@ def train(
     )
     start = ckpt.latest_step()
     if start is not None:
+        _check_steps(cfg.run.steps, start, workdir)
         config_base.check_same_model(ckpt.read_config(start), cfg, str(workdir))
         tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)
         state, normalizer = tree["train_state"], tree["normalizer"]
@@ -183,7 +210,8 @@ def train(
     state = jax.device_put(state, repl)
     normalizer = jax.device_put(normalizer, repl)
     config_dict = config_base.to_dict(cfg)
-    write_run_metadata(workdir, {"trajectory": config_dict, "data": str(data_root)}, cfg.run.seed)
+    run = run_metadata({"trajectory": config_dict, "data": str(data_root)}, cfg.run.seed)
+    fileio.write_json(workdir / "run.json", {**run, "clips": {"data": report}})
     truncate_jsonl(workdir / LOG, start)
 
     step_fn = _jitted_step(cfg.model, cfg.loss, cfg.optim, cfg.run.steps, cfg.run.seed, n_dev)
@@ -214,6 +242,7 @@ def train(
         "resumed_from": resumed_from,
         "last": last,
         "data": data.report,
+        "skipped": len(report["skipped"]),
     }
 
 

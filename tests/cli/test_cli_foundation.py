@@ -83,3 +83,27 @@ def test_make_toy_data_and_check(tmp_path, capsys):
     assert "14 clips loaded" in capsys.readouterr().out
     assert main(["make-toy-data", str(tmp_path / "x"), "--holdout", "dance"]) == 2
     assert "unknown held-out families" in capsys.readouterr().err
+
+
+def test_progress_bars_redraw_rarely_off_a_terminal(tmp_path, monkeypatch, capsys):
+    """Into a log file (not a terminal) a bar redraws at most once a minute: few lines, not one
+    per update."""
+    import io
+    import os
+
+    from tqdm import tqdm
+
+    from bmocap_jax.cli.main import main
+
+    monkeypatch.delenv("TQDM_MININTERVAL", raising=False)
+    assert main(["data", "check", str(tmp_path / "nowhere")]) == 2  # stderr is captured
+    assert os.environ["TQDM_MININTERVAL"] == "60"
+    log = io.StringIO()
+    for _ in tqdm(range(2000), file=log, disable=False):
+        pass
+    assert log.getvalue().count("\r") <= 3
+    monkeypatch.delenv("TQDM_MININTERVAL")
+    log = io.StringIO()
+    for _ in tqdm(range(2000), file=log, disable=False, miniters=1, mininterval=0):
+        pass
+    assert log.getvalue().count("\r") > 1000  # the default redraws: what the setting prevents

@@ -668,7 +668,9 @@ def test_import_stage_fails_when_no_file_imports(tmp_path):
     (tmp_path / "broken.bvh").write_text("HIERARCHY\nROOT x\n{\n")
     with pytest.raises(DataError, match="no clip imported .1 failed.*broken.bvh"):
         bvh_import.import_bvh_files([tmp_path], tmp_path / "ds", progress=False)
-    assert not (tmp_path / "ds" / "report.json").exists()
+    report = json.loads((tmp_path / "ds" / "report.json").read_text())  # the reason is on record
+    assert report["clips"] == {} and "no MOTION" in report["failed"][str(tmp_path / "broken.bvh")]
+    assert not (tmp_path / "ds" / "all.txt").exists()
 
 
 def test_cli_import_and_export(tmp_path, bvh_samples, capsys):
@@ -677,6 +679,19 @@ def test_cli_import_and_export(tmp_path, bvh_samples, capsys):
     for name in ("iclone_02_01", "iclone_07_12"):
         shutil.copy(bvh_samples / f"{name}.bvh", src)
     (src / "broken.bvh").write_text("HIERARCHY\nROOT x\n{\n")
+    # A hierarchy deeper than Python's recursion limit stopped the whole folder (RecursionError),
+    # and 'Frame Time: 1000' asked the resampler for millions of frames: both now fail alone.
+    deep = ["HIERARCHY", "ROOT j0", "{", "OFFSET 0 0 0", "CHANNELS 3 Xposition Yposition Zposition"]
+    for i in range(1, 1500):
+        deep += [f"JOINT j{i}", "{", "OFFSET 0 1 0", "CHANNELS 1 Zrotation"]
+    deep += ["End Site", "{", "OFFSET 0 1 0", "}"] + ["}"] * 1500
+    deep += ["MOTION", "Frames: 1", "Frame Time: 0.05", " ".join(["0"] * 1502)]
+    (src / "deep.bvh").write_text("\n".join(deep) + "\n")
+    head, motion = (bvh_samples / "iclone_07_12.bvh").read_text().split("MOTION", 1)
+    rows = motion.strip().splitlines()[2:]
+    (src / "slow.bvh").write_text(
+        head + "MOTION\nFrames: 132\nFrame Time: 1000\n" + "\n".join(rows) + "\n"
+    )
     caps = tmp_path / "caps.txt"
     caps.write_text(
         "iclone_02_01\ta person walks forward\niclone_02_01\tsomeone walks\nother\tunused\n"
@@ -694,9 +709,11 @@ def test_cli_import_and_export(tmp_path, bvh_samples, capsys):
             str(caps),
             "--split",
             "test",
+            "--max-frames",
+            "57",  # iclone_02_01's frames at 20 fps: a limit is inclusive
         ]
     )
-    assert status == 1  # the broken file is reported, the others imported
+    assert status == 1  # the broken files are reported, the others imported
     assert layout.read_split(out, "test") == ["iclone_02_01", "iclone_07_12"]
     assert layout.read_groups(out) == {"iclone_02_01": "cmu_walk", "iclone_07_12": "cmu_walk"}
     res = layout.load_split(out, "test", joints=True)
@@ -708,11 +725,18 @@ def test_cli_import_and_export(tmp_path, bvh_samples, capsys):
     assert not (out / "texts" / "iclone_07_12.txt").exists()
     assert np.load(out / "joints" / "iclone_02_01.npy").shape == (57, 22, 3)
     report = json.loads((out / "report.json").read_text())
-    assert set(report["clips"]) == {"iclone_02_01", "iclone_07_12"} and len(report["failed"]) == 1
+    failed = report["failed"]
+    assert set(report["clips"]) == {"iclone_02_01", "iclone_07_12"} and len(failed) == 3
+    assert (
+        "hierarchy depth is 101, more than the limit max_depth = 100"
+        in failed[str(src / "deep.bvh")]
+    )
+    assert "is 2620001, more than the limit max_frames = 57" in failed[str(src / "slow.bvh")]
     assert report["clips"]["iclone_02_01"]["mapping"]["head"]["source"] == "CC_Base_Head"
     assert report["last_run"]["captions_without_clip"] == ["other"]
     md = (out / "report.md").read_text()
-    assert "| left_elbow | CC_Base_L_Forearm |" in md and "broken.bvh" in md
+    assert "| left_elbow | CC_Base_L_Forearm |" in md
+    assert all(f"{name}.bvh: " in md for name in ("broken", "deep", "slow"))
     assert not list(out.rglob(".*.tmp"))
     bvh_out = tmp_path / "back.bvh"
     assert main(["export-bvh", str(out / "new_joints" / "iclone_02_01.npy"), str(bvh_out)]) == 0

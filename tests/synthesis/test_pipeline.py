@@ -111,6 +111,12 @@ def test_sharded_run_resumes_to_the_same_bytes(source, prior, tmp_path):
         b = sorted((resumed / sub).iterdir())
         assert [p.name for p in a] == [p.name for p in b]
         assert all(x.read_bytes() == y.read_bytes() for x, y in zip(a, b))
+    # a finished shard whose file went missing is found on resume and redone, to the same bytes
+    lost = resumed / "new_joints" / "syn_00000_0000.npy"
+    kept = lost.read_bytes()
+    lost.unlink()
+    again = synth.synthesize_dataset(source, resumed, SMALL, prior, progress=False)
+    assert again["complete"] and again["redone_shards"] == [0] and lost.read_bytes() == kept
     prov = json.loads((straight / "provenance.json").read_text())
     assert prov["complete"] and prov["config"]["prior"] == prior.name
     with pytest.raises(DataError, match="other settings"):

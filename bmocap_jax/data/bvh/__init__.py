@@ -1,7 +1,8 @@
 """BVH motion capture in and out of the HumanML3D layout (docs/data_io.md).
 
-`format`: the text format; `motion`: channels, resampling, joint positions; `mapping`: the 22
-target joints; `units`: units and up axis; `convert`: import; `export`: joints -> BVH.
+`format`: the text format; `limits`: the largest input accepted; `motion`: channels, resampling,
+joint positions; `mapping`: the 22 target joints; `units`: units and up axis; `convert`: import;
+`export`: joints -> BVH.
 """
 
 from bmocap_jax.data.bvh.convert import (
@@ -23,10 +24,19 @@ from bmocap_jax.data.bvh.format import (
     AXIS_LETTERS,
     Bvh,
     BvhJoint,
+    check_bvh,
     format_bvh,
+    hierarchy_depth,
     parse_bvh,
     read_bvh,
     write_bvh,
+)
+from bmocap_jax.data.bvh.limits import (
+    DEFAULT_LIMITS,
+    LIMIT_FLAGS,
+    LIMIT_HELP,
+    BvhLimits,
+    limits_with,
 )
 from bmocap_jax.data.bvh.mapping import (
     BUILTIN_MAPS,
@@ -41,11 +51,13 @@ from bmocap_jax.data.bvh.motion import (
     TARGET_FPS,
     bucket,
     bvh_positions,
+    check_output_frames,
     joint_positions,
     local_rotations,
     local_translations,
     position_mode,
     resample,
+    resample_count,
     resample_times,
     rest_positions,
 )
@@ -67,9 +79,13 @@ __all__ = [
     "Bvh",
     "BvhImport",
     "BvhJoint",
+    "BvhLimits",
+    "DEFAULT_LIMITS",
     "JointMapping",
     "JointSource",
     "LIMB_JOINTS",
+    "LIMIT_FLAGS",
+    "LIMIT_HELP",
     "TARGET_FPS",
     "TYPICAL_LEG_M",
     "UNITS",
@@ -78,6 +94,8 @@ __all__ = [
     "bucket_frames",
     "bvh_positions",
     "bvh_to_joints",
+    "check_bvh",
+    "check_output_frames",
     "continuous_euler",
     "detect_skeleton",
     "detect_up",
@@ -86,10 +104,12 @@ __all__ = [
     "facing_warning",
     "format_bvh",
     "header_units",
+    "hierarchy_depth",
     "humanml3d_features",
     "import_bvh",
     "joint_positions",
     "leg_length",
+    "limits_with",
     "load_joint_map",
     "load_joints_any",
     "load_motion",
@@ -99,6 +119,7 @@ __all__ = [
     "position_mode",
     "read_bvh",
     "resample",
+    "resample_count",
     "resample_times",
     "resolve_mapping",
     "resolve_units",

@@ -10,11 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from bmocap_jax.data import humanml3d as layout
-from bmocap_jax.data.bvh.format import Bvh, read_bvh
+from bmocap_jax.data.bvh.format import Bvh, check_bvh, read_bvh
+from bmocap_jax.data.bvh.limits import DEFAULT_LIMITS, BvhLimits, positive_finite
 from bmocap_jax.data.bvh.mapping import JointMapping, resolve_mapping
 from bmocap_jax.data.bvh.motion import (
     TARGET_FPS,
     bucket,
+    check_output_frames,
     joint_positions,
     local_rotations,
     local_translations,
@@ -33,6 +35,8 @@ from bmocap_jax.data.bvh.units import (
 from bmocap_jax.errors import DataError
 from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.skeleton import topology as topo
+
+MAX_POSITION_M = 1e5  # farther joints (100 km) mean wrong units or a broken file, not motion
 
 
 @dataclasses.dataclass
@@ -86,8 +90,18 @@ def bvh_to_joints(
     up: str = "auto",
     fps: float | None = TARGET_FPS,
     positions: str = "auto",
+    limits: BvhLimits | None = None,
 ) -> tuple[np.ndarray, dict]:
-    """(T, 22, 3) metres, Y up, at `fps` (None: the file's rate), and notes on what was done."""
+    """(T, 22, 3) metres, Y up, at `fps` (None: the file's rate), and notes on what was done.
+
+    `limits` (default DEFAULT_LIMITS) bounds the file and the frames produced; both are checked
+    before the motion is converted (DataError naming the file and the limit).
+    """
+    limits = limits or DEFAULT_LIMITS
+    if fps is not None:
+        fps = positive_finite(fps, "fps")
+    check_bvh(bvh, limits)
+    check_output_frames(bvh, fps, limits)
     notes: list[str] = []
     mode = positions
     if positions == "auto":
@@ -95,7 +109,9 @@ def bvh_to_joints(
         notes += pos_notes
     quats, trans = local_rotations(bvh), local_translations(bvh, mode)
     if fps is not None and abs(fps - bvh.fps) > 1e-6:
-        quats, trans = resample(quats, trans, bvh.fps, fps)
+        quats, trans = resample(
+            quats, trans, bvh.fps, fps, max_frames=limits.max_frames, where=bvh.source
+        )
     joints = mapping.apply(joint_positions(bvh, quats, trans))
     hint = header_units(bvh) if units == "auto" else None
     if hint is not None:
@@ -113,6 +129,12 @@ def bvh_to_joints(
         notes.append(facing)
     if not np.isfinite(joints).all():
         raise DataError(f"{bvh.source}: forward kinematics produced non-finite positions")
+    reach = float(np.abs(joints).max())
+    if reach > MAX_POSITION_M:
+        raise DataError(
+            f"{bvh.source}: joints reach {reach:.3g} m from the origin after converting "
+            f"{unit_name} (more than {MAX_POSITION_M:g} m): check --units and the file's values"
+        )
     info = {
         "units": unit_name,
         "metres_per_unit": scale,
@@ -137,23 +159,37 @@ def import_bvh(
     positions: str = "auto",
     mode: str = "reference",
     name: str | None = None,
+    limits: BvhLimits | None = None,
 ) -> BvhImport:
     """Read a BVH file (or a parsed `Bvh`) and process it into the HumanML3D representation.
 
     Steps: docs/data_io.md, "What the importer does". `units`: 'auto' (guessed from the leg length),
     'm', 'cm', 'mm', 'inch', 'cmu' or metres per unit; `up`: 'auto' or '+y', '+z', ...;
     `positions`: how position channels combine with OFFSETs ('auto', 'replace', 'add');
-    `mode`: the codec mode ('reference' reproduces the released HumanML3D data).
+    `mode`: the codec mode ('reference' reproduces the released HumanML3D data); `limits`
+    (default DEFAULT_LIMITS): the largest file and output accepted, e.g.
+    `limits=BvhLimits(max_frames=500_000)`.
     """
-    bvh = source if isinstance(source, Bvh) else read_bvh(source)
+    fps = positive_finite(fps, "fps")
+    limits = limits or DEFAULT_LIMITS
+    if isinstance(source, Bvh):
+        bvh = source
+        check_bvh(bvh, limits)
+    else:
+        bvh = read_bvh(source, limits=limits)
+    check_output_frames(bvh, fps, limits)
     name = name or (Path(bvh.source).stem if bvh.source != "<string>" else "clip")
     mapping = resolve_mapping(bvh, joint_map, skeleton)
-    joints, info = bvh_to_joints(bvh, mapping, units=units, up=up, fps=fps, positions=positions)
+    joints, info = bvh_to_joints(
+        bvh, mapping, units=units, up=up, fps=fps, positions=positions, limits=limits
+    )
     if joints.shape[0] < 2:
         raise DataError(
             f"{bvh.source}: {joints.shape[0]} frame(s) at {fps:g} fps; a clip needs at least 2"
         )
     features, new_joints = humanml3d_features(joints, mode)
+    if not (np.isfinite(features).all() and np.isfinite(new_joints).all()):
+        raise DataError(f"{bvh.source}: the HumanML3D features are not finite")
     lengths = np.linalg.norm(
         new_joints - new_joints[:, list(max(p, 0) for p in topo.PARENTS)], axis=-1
     )[:, 1:]
@@ -195,10 +231,11 @@ def load_motion(path: str | Path) -> np.ndarray:
     )
 
 
-def load_joints_any(path: str | Path) -> np.ndarray:
-    """Joints (T, 22, 3) from a joints .npy, a features .npy (decoded) or a .bvh (imported)."""
+def load_joints_any(path: str | Path, *, limits: BvhLimits | None = None) -> np.ndarray:
+    """Joints (T, 22, 3) from a joints .npy, a features .npy (decoded) or a .bvh (imported
+    within `limits`)."""
     path = Path(path)
     if path.suffix.lower() == ".bvh":
-        return import_bvh(path).new_joints
+        return import_bvh(path, limits=limits).new_joints
     motion = load_motion(path)
     return np.asarray(codec.decode(motion)) if motion.ndim == 2 else motion

@@ -15,6 +15,7 @@ import numpy as np
 
 from bmocap_jax.data.bvh.convert import bucket_frames, load_motion
 from bmocap_jax.data.bvh.format import Bvh, BvhJoint, format_bvh, write_bvh
+from bmocap_jax.data.bvh.limits import positive_finite
 from bmocap_jax.data.bvh.motion import TARGET_FPS
 from bmocap_jax.data.bvh.units import UNITS
 from bmocap_jax.errors import DataError
@@ -154,8 +155,9 @@ def export_bvh(
     rotations come from `kinematics.swing_inverse_kinematics` (sign-continuous through
     rotations.qfix) and are written as Euler angles made continuous by `continuous_euler`;
     `order`/`root_order` are the channel orders (the root's yaw comes first by default, so
-    turning never nears gimbal lock).
+    turning never nears gimbal lock). `fps` must be finite and positive (ConfigError).
     """
+    fps = positive_finite(fps, "fps")
     joints = _as_joints(motion, where)
     if units not in UNITS:
         raise DataError(f"unknown units {units!r}; use one of {', '.join(UNITS)}")
@@ -215,6 +217,7 @@ def export_bvh_file(
     root_order: str = "YXZ",
 ) -> np.ndarray:
     """Export a joints or features .npy file as a BVH file; returns the motion read."""
+    fps = positive_finite(fps, "fps")
     motion = load_motion(src)
     text = export_bvh(
         motion, fps=fps, units=units, order=order, root_order=root_order, where=str(src)

@@ -13,7 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bmocap_jax.data.bvh.format import AXIS_LETTERS, Bvh
+from bmocap_jax.data.bvh.format import AXIS_LETTERS, Bvh, check_bvh
+from bmocap_jax.data.bvh.limits import (
+    DEFAULT_LIMITS,
+    BvhLimits,
+    check_count,
+    exceeded,
+    positive_finite,
+)
 from bmocap_jax.skeleton import kinematics as kin
 from bmocap_jax.skeleton import rotations as rot
 from bmocap_jax.skeleton import topology as topo
@@ -96,21 +103,56 @@ def local_translations(bvh: Bvh, positions: str = "replace") -> np.ndarray:
     return trans
 
 
-def resample_times(num_frames: int, src_fps: float, dst_fps: float) -> np.ndarray:
-    """Source-frame coordinates (fractional) of the output frames k / dst_fps within the clip."""
-    duration = (num_frames - 1) / src_fps
-    count = int(math.floor(duration * dst_fps + 1e-6)) + 1
-    return np.arange(count) * (src_fps / dst_fps)
+def resample_count(num_frames: int, src_fps: float, dst_fps: float) -> float:
+    """How many output frames `resample_times` gives (inf when that overflows), unallocated."""
+    src = positive_finite(src_fps, "source fps")
+    dst = positive_finite(dst_fps, "fps")
+    raw = (max(num_frames, 1) - 1) / src * dst + 1e-6
+    return float(math.floor(raw) + 1) if math.isfinite(raw) else math.inf
 
 
-def resample(quats: np.ndarray, trans: np.ndarray, src_fps: float, dst_fps: float = TARGET_FPS):
+def resample_times(
+    num_frames: int,
+    src_fps: float,
+    dst_fps: float,
+    *,
+    max_frames: int | None = None,
+    where: str = "motion",
+) -> np.ndarray:
+    """Source-frame coordinates (fractional) of the output frames k / dst_fps within the clip.
+
+    With `max_frames`, more output frames than that raise DataError naming `where`; the count
+    is checked before the array is made.
+    """
+    count = resample_count(num_frames, src_fps, dst_fps)
+    if max_frames is not None and not count <= max_frames:
+        raise exceeded(
+            where,
+            f"the frame count after resampling {num_frames} frames from {src_fps:g} to "
+            f"{dst_fps:g} fps",
+            int(count) if count < 1e15 else count,
+            "max_frames",
+            max_frames,
+        )
+    return np.arange(int(count)) * (src_fps / dst_fps)
+
+
+def resample(
+    quats: np.ndarray,
+    trans: np.ndarray,
+    src_fps: float,
+    dst_fps: float = TARGET_FPS,
+    *,
+    max_frames: int | None = None,
+    where: str = "motion",
+):
     """Resample local rotations by SLERP and translations linearly to `dst_fps`.
 
     quats (F, J, 4), trans (F, J, 3) -> (T, J, 4), (T, J, 3). When the ratio is an integer this
-    picks every n-th frame exactly (the HumanML3D stride).
+    picks every n-th frame exactly (the HumanML3D stride). `max_frames`: see `resample_times`.
     """
     num_frames = quats.shape[0]
-    pos = resample_times(num_frames, src_fps, dst_fps)
+    pos = resample_times(num_frames, src_fps, dst_fps, max_frames=max_frames, where=where)
     lo = np.clip(np.floor(pos + 1e-9).astype(int), 0, num_frames - 1)
     hi = np.minimum(lo + 1, num_frames - 1)
     frac = np.clip(pos - lo, 0.0, 1.0)
@@ -127,6 +169,30 @@ def resample(quats: np.ndarray, trans: np.ndarray, src_fps: float, dst_fps: floa
     q = np.where(frac[:, None, None] == 0.0, quats[lo], q)
     tr = trans[lo] + frac[:, None, None] * (trans[hi] - trans[lo])
     return q, tr
+
+
+def check_output_frames(bvh: Bvh, fps: float | None, limits: BvhLimits | None = None) -> int:
+    """Frames `bvh` gives at `fps` (None: the file's rate), checked against `limits` (frames,
+    and frames x nodes) before any array is made; raises DataError naming the file."""
+    limits = limits or DEFAULT_LIMITS
+    if fps is None or abs(fps - bvh.fps) <= 1e-6:
+        count, what = float(bvh.num_frames), f"the frame count at the file's {bvh.fps:g} fps"
+    else:
+        count = resample_count(bvh.num_frames, bvh.fps, fps)
+        what = (
+            f"the frame count after resampling {bvh.num_frames} frames from {bvh.fps:g} to "
+            f"{fps:g} fps"
+        )
+    shown = int(count) if count < 1e15 else count
+    check_count(bvh.source, what, shown, "max_frames", limits)
+    check_count(
+        bvh.source,
+        f"frames x hierarchy nodes of the output ({shown} x {len(bvh.joints)})",
+        count * len(bvh.joints),
+        "max_values",
+        limits,
+    )
+    return int(count)
 
 
 def joint_positions(bvh: Bvh, quats: np.ndarray, trans: np.ndarray) -> np.ndarray:
@@ -153,11 +219,25 @@ def rest_positions(bvh: Bvh) -> np.ndarray:
     return pos
 
 
-def bvh_positions(bvh: Bvh, fps: float | None = None, positions: str = "replace") -> np.ndarray:
-    """Joint positions (T, J, 3) in file units, resampled to `fps` (None keeps the file's rate)."""
+def bvh_positions(
+    bvh: Bvh,
+    fps: float | None = None,
+    positions: str = "replace",
+    *,
+    limits: BvhLimits | None = None,
+) -> np.ndarray:
+    """Joint positions (T, J, 3) in file units, resampled to `fps` (None keeps the file's rate).
+
+    `limits` (default DEFAULT_LIMITS) bounds the frames produced (see `check_output_frames`).
+    """
+    limits = limits or DEFAULT_LIMITS
+    check_bvh(bvh, limits)
+    check_output_frames(bvh, fps, limits)
     quats, trans = local_rotations(bvh), local_translations(bvh, positions)
     if fps is not None:
-        quats, trans = resample(quats, trans, bvh.fps, fps)
+        quats, trans = resample(
+            quats, trans, bvh.fps, fps, max_frames=limits.max_frames, where=bvh.source
+        )
     return joint_positions(bvh, quats, trans)
 
 
