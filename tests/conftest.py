@@ -13,11 +13,21 @@ from pathlib import Path
 # Tests compile many small programs: XLA's cheap-compile mode roughly halves the suite's time.
 # Set before jax is imported; subprocesses and notebook kernels inherit it.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# XLA:CPU's older loop emitters compile the suite's many small fusions about twice as fast as
+# the MLIR fusion emitters (measured: the cold quick demo 110 s -> 60 s); numerics are checked
+# against references with tolerances, and determinism within one setting, so either serves.
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+    ).strip()
 # A compilation cache shared by the test workers (pytest -n 2), subprocesses and notebook kernels
 # of one run: a program compiled by one is loaded by the others.
 os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache")
 )
+# Cache every program, not only those over a second to compile: the suite compiles thousands of
+# small ones, and the other worker, subprocesses and notebook kernels load them instead.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -132,6 +132,9 @@ def write_captions(path: str | Path, captions: Sequence[Caption]) -> None:
     fileio.write_text(path, "".join(c.to_line() + "\n" for c in captions))
 
 
+MAX_ABS_VALUE = 1e4  # |value| bound of joints (m) and features: 10 km, far past any real clip
+
+
 def _check_array(
     arr: np.ndarray, expected_tail: tuple[int, ...], path: Path, min_frames: int
 ) -> np.ndarray:
@@ -148,14 +151,45 @@ def _check_array(
         raise DataError(
             f"{path}: non-finite values in {bad.sum()} frames (first: {frames[:5].tolist()})"
         )
+    huge = (np.abs(arr.reshape(arr.shape[0], -1)) > MAX_ABS_VALUE).any(axis=1)
+    if huge.any():
+        frames = np.flatnonzero(huge)
+        raise DataError(
+            f"{path}: values beyond ±{MAX_ABS_VALUE:g} (metres, or feature units) in {huge.sum()} "
+            f"frames (first: {frames[:5].tolist()}); no human motion has them"
+        )
     return arr.astype(np.float32, copy=False)
 
 
+def _check_npy_header(path: Path) -> None:
+    """The header's shape and dtype must account for exactly the bytes the file holds, so a
+    forged header can never make the reader allocate more than the file's size."""
+    fmt = np.lib.format
+    with open(path, "rb") as f:
+        version = fmt.read_magic(f)
+        read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, _, dtype = read(f, max_header_size=10_000)
+        offset = f.tell()
+    if dtype.hasobject:
+        return  # np.load refuses pickled arrays below
+    size = path.stat().st_size - offset
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if need != size:
+        raise DataError(
+            f"{path}: its header declares an array of shape {tuple(shape)} ({need} bytes) but "
+            f"the file holds {size} bytes after it (truncated or damaged)"
+        )
+
+
 def load_npy(path: Path) -> np.ndarray:
-    """The array of a .npy file; missing (or a folder), unreadable or pickled is a DataError."""
+    """The array of a .npy file; missing (or a folder), unreadable, inconsistent with its own
+    header, or pickled is a DataError."""
     path = fileio.check_file(path)
     try:
+        _check_npy_header(path)
         return np.load(path, allow_pickle=False)
+    except DataError:
+        raise
     except Exception as exc:  # noqa: BLE001 - any reader failure is a data problem
         raise DataError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from exc
 

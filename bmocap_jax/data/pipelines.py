@@ -71,6 +71,18 @@ def skip_message(report: dict, record: str) -> str | None:
     )
 
 
+def report_skipped(loaded: LoadResult, root, split: str, record: str) -> dict:
+    """`clip_report` of an evaluation's split, with its one line on stderr when clips were
+    skipped (evaluations never refuse: they say what they left out and where it is listed)."""
+    import sys
+
+    report = clip_report(loaded, root, split)
+    message = skip_message(report, record)
+    if message:
+        print(message.replace(" (--strict refuses such data)", ""), file=sys.stderr)
+    return report
+
+
 def window_dataset(
     clips: FeatureClips, window: int, seed: int, mean: np.ndarray, std: np.ndarray
 ) -> grain.MapDataset:

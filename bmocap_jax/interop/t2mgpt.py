@@ -409,7 +409,7 @@ def read_manifest(folder: str | Path) -> dict:
     if not path.is_file():
         raise DataError(f"{folder}: not a converted T2M-GPT folder (no {MANIFEST}); "
                         "convert the checkpoints with `bmocap import-t2mgpt`")
-    meta = json.loads(path.read_text())
+    meta = fileio.read_json(path)
     if meta.get("format") != FORMAT or int(meta.get("version", 0)) > VERSION:
         raise DataError(
             f"{path}: format {meta.get('format')!r} v{meta.get('version')} "

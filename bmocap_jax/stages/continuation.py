@@ -14,6 +14,7 @@ import numpy as np
 
 from bmocap_jax import fileio
 from bmocap_jax.data import humanml3d as layout
+from bmocap_jax.data import pipelines
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.generator.inference import Generator
@@ -226,6 +227,7 @@ def evaluate_continuation(
     check_prefix(prefix_frames, unit, generator.config.block_size - 1)
     n_pre = int(prefix_frames)
     loaded = layout.load_split(data_root, split, captions=True, min_frames=unit)
+    data = pipelines.report_skipped(loaded, data_root, split, "the results' 'data'")
     items = [it for it in tm.build_eval_items(loaded.clips) if it.num_frames > n_pre + 2]
     if len(items) < batch_size:
         raise DataError(
@@ -271,4 +273,5 @@ def evaluate_continuation(
         "split": split,
         "items": len(items),
     }
+    results["data"] = data
     return results

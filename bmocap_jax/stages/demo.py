@@ -781,6 +781,8 @@ def run_demo(
     out: Path, quick: bool, seed: int = 0, data: Path | None = None, shared: bool = True
 ) -> DemoContext:
     """Run every stage; `shared=False` ignores the shared real data (a fresh machine's run)."""
+    if data is not None:
+        layout.read_split(data, "all")  # a wrong --data stops here, before OUT is made
     found = _find_shared_samples() if shared else None
     ctx = DemoContext(out=out, quick=quick, seed=seed, data=data, shared=found)
     ctx.inputs = find_inputs(found)

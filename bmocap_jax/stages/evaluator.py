@@ -7,7 +7,6 @@ The recipe and the protocol: docs/evaluation.md.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from collections.abc import Callable, Sequence
 from functools import lru_cache, partial
@@ -282,7 +281,7 @@ def train_evaluator(
     workdir.mkdir(parents=True, exist_ok=True)
     vocab_path = workdir / "vocab.json"
     vocab = (
-        tm.Vocabulary(tuple(json.loads(vocab_path.read_text()))) if vocab_path.is_file() else None
+        tm.Vocabulary(tuple(fileio.read_json(vocab_path))) if vocab_path.is_file() else None
     )
     data = prepare_training_data(data_dir, cfg, vocab)
     if cfg.text == "vocab" and vocab is None:

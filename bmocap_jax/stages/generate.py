@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bmocap_jax import fileio
-from bmocap_jax.data import bvh
+from bmocap_jax.data import bvh, pipelines
 from bmocap_jax.data import humanml3d as layout
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features import humanml3d as codec
@@ -489,6 +489,7 @@ def evaluate_generator(
 
     check_tokenizer(generator, tokenizer)
     loaded = layout.load_split(data_root, split, captions=True, min_frames=tokenizer.downsampling)
+    data = pipelines.report_skipped(loaded, data_root, split, "the results' 'data'")
     items = tm.build_eval_items(loaded.clips)
     if len(items) < batch_size:
         raise DataError(
@@ -524,6 +525,7 @@ def evaluate_generator(
         "tokenizer_hash": generator.meta.get("tokenizer_hash"),
         "split": split, "items": len(items), "mm_samples": mm_samples, "greedy": greedy,
     }
+    results["data"] = data
     return results
 
 

@@ -145,7 +145,7 @@ def synthesize_dataset(
               "trajectory": None if trajectory is None else str(trajectory)}
     previous = out / "provenance.json"
     if previous.is_file():
-        saved = json.loads(previous.read_text()).get("config", {})
+        saved = fileio.read_json(previous).get("config", {})
         changed = config_base.diff(saved, config)
         if changed:
             raise DataError(
@@ -238,7 +238,7 @@ def finalize(
     """When every shard is complete: split files, Mean/Std and the provenance summary (with
     `report`, the source clips skipped; `redone_shards`, those found damaged and redone)."""
     manifests = [shard_manifest(out, s) for s in range(num_shards)]
-    done = [json.loads(m.read_text()) for m in manifests if m.is_file()]
+    done = [fileio.read_json(m) for m in manifests if m.is_file()]
     summary = {"shards": num_shards, "complete_shards": len(done), "source_clips": source_clips,
                "source_frames": source_frames, "out": str(out),
                "skipped_source_clips": 0 if report is None else len(report["skipped"]),

@@ -321,9 +321,11 @@ def evaluate(
     from bmocap_jax.evaluation import metrics
     from bmocap_jax.features import humanml3d as codec
 
+    data = None
     if clips is None:
         result = layout.load_split(root, split, min_frames=tokenizer.downsampling)
         clips = result.clips
+        data = pipelines.report_skipped(result, root, split, "the results' 'data'")
     if not clips:
         raise DataError(f"{root} [{split}]: no clip to evaluate")
     groups = layout.read_groups(root) if groups is None else groups
@@ -367,6 +369,7 @@ def evaluate(
         "frames": err_count["all"],
         "num_codes": tokenizer.num_codes,
         "split": split,
+        **({"data": data} if data is not None else {}),
     }
 
 

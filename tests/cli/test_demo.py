@@ -78,3 +78,9 @@ def test_demo_finds_the_shared_inputs(shared_data, monkeypatch):
     only_env = demo.find_inputs(None)
     assert not only_env["humanml3d_samples"]["found"]
     assert only_env["pose_prior"]["source"] == "$BMOCAP_POSE_PRIOR_DIR"
+
+
+def test_demo_refuses_a_wrong_data_folder_before_writing(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--quick", "--data", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+    assert "nowhere" in capsys.readouterr().err and not out.exists()

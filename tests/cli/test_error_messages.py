@@ -323,3 +323,18 @@ def test_checkpointer_reports_damaged_arrays_and_items(tmp_path):
     with Checkpointer(tmp_path / "c") as ckpt:
         with pytest.raises(DataError, match=r"config/metadata holds a list, expected a JSON"):
             ckpt.read_config(1)
+
+
+def test_damaged_json_beside_models_names_the_file(tmp_path, capsys):
+    """A damaged t2mgpt.json (converted T2M-GPT folder) is a one-line error naming it."""
+    from bmocap_jax.cli.main import main
+    from bmocap_jax.interop import t2mgpt
+
+    folder = tmp_path / "t2mgpt"
+    folder.mkdir()
+    (folder / t2mgpt.MANIFEST).write_text("{not json")
+    argv = ["generate", "--workdir", str(folder), "--tokenizer", str(folder), "--text", "a",
+            "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{folder / t2mgpt.MANIFEST}: not valid JSON" in err[0]

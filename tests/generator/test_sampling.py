@@ -217,7 +217,9 @@ def test_prefix_is_kept_and_continued_like_the_full_forward(tiny):
         np.testing.assert_array_equal(tokens[row, : plen[row]], prefix[row, : plen[row]])
         seq = list(tokens[row, : plen[row]])
         while len(seq) < 8:
-            logits = gpt.logits(params, clip[row : row + 1], jnp.asarray([seq], jnp.int32), model)
+            # causal: position len(seq) sees only the tokens before it, so pad to one shape
+            padded = jnp.asarray([seq + [0] * (8 - len(seq))], jnp.int32)
+            logits = gpt.logits(params, clip[row : row + 1], padded, model)
             nxt = int(np.argmax(np.asarray(logits)[0, len(seq)]))
             if nxt == CFG.num_codes:
                 break

@@ -387,3 +387,26 @@ def test_training_keeps_the_best_fid_checkpoint_across_a_resume(setup, tmp_path)
         gen_stage.load_generator(setup["gen_dir"], checkpoint="best_fid")
     with pytest.raises(DataError, match="tokenizer workdir, not a generator run"):
         gen_stage.train(cfg, setup["tok_dir"], root / "tokens", root / "text", progress=False)
+
+
+def test_evaluations_say_which_clips_they_left_out(setup, capsys):
+    """A split naming a missing clip: the tokenizer's MPJPE evaluation and the continuation
+    benchmark go on without it, say so on stderr and list it in their results."""
+    from bmocap_jax.data import text_motion as tm
+    from bmocap_jax.stages import continuation as cont
+
+    data = setup["root"] / "toy"
+    ids = layout.read_split(data, "all")
+    layout.write_split(data, "with_ghost", [*ids, "ghost"])
+    res = tok_stage.evaluate(setup["tokenizer"], data, "with_ghost")
+    assert res["clips"] == len(ids)
+    assert [s["id"] for s in res["data"]["skipped"]] == ["ghost"]
+    assert f"{data} [with_ghost]: skipped 1 of {len(ids) + 1} listed clips" in (
+        capsys.readouterr().err
+    )
+    clips = layout.load_split(data, "all", captions=True).clips
+    evaluator = StubEvaluator(tm.build_vocabulary(c for clip in clips for c in clip.captions))
+    args = (setup["generator"], setup["tokenizer"], setup["encoder"], evaluator, data, 8)
+    res = cont.evaluate_continuation(*args, "with_ghost", repeats=1, batch_size=8)
+    assert [s["id"] for s in res["data"]["skipped"]] == ["ghost"]
+    assert "skipped 1 of" in capsys.readouterr().err
