@@ -398,8 +398,9 @@ def fuzz_child(samples: Path, out: Path, seed: int, count: int) -> dict:
     limit = _address_space() + FUZZ_HEADROOM
     resource.setrlimit(resource.RLIMIT_AS, (limit, resource.getrlimit(resource.RLIMIT_AS)[1]))
     crashes: list[str] = []
-    try:  # the limit is in force: one array of the whole headroom cannot be had
-        np.empty(FUZZ_HEADROOM, np.uint8)
+    try:  # the limit is in force: twice the headroom cannot be had (once may just fit, when
+        # the process unmapped something after VmSize was read)
+        np.empty(2 * FUZZ_HEADROOM, np.uint8)
         crashes.append("the address-space limit is not in force")
     except MemoryError:
         pass
