@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from bmocap_jax.cli.arguments import add_checkpoint_argument, check_resume
+from bmocap_jax.cli.arguments import add_generation_arguments, check_resume, generation_models
 from bmocap_jax.configs import generator as generator_config
 from bmocap_jax.data import text_tokens
 from bmocap_jax.errors import ConfigError
@@ -65,16 +65,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     train.set_defaults(func=run_train)
     ev = cmds.add_parser("eval", help="T2M-GPT's generation benchmark with 95%% intervals")
-    ev.add_argument(
-        "--workdir", type=Path, required=True, help="a generator workdir (or T2M-GPT weights)"
-    )
-    ev.add_argument(
-        "--tokenizer", type=Path, required=True, help="the tokenizer its tokens came from"
-    )
+    add_generation_arguments(ev, samples=False)
     ev.add_argument(
         "--data", type=Path, required=True, help="a captioned dataset (HumanML3D layout)"
     )
-    add_checkpoint_argument(ev)
     ev.add_argument("--evaluator", type=Path, required=True, help="a text-motion evaluator folder")
     ev.add_argument("--split", default="test")
     ev.add_argument("--repeats", type=int, default=20)
@@ -86,13 +80,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="generations per text for MultiModality (T2M-GPT: 30)",
     )
     ev.add_argument("--batch-size", type=int, default=32)
-    ev.add_argument("--text-features-encoder", choices=("hashed", "clip"), default=None)
-    ev.add_argument(
-        "--clip",
-        type=Path,
-        default=None,
-        help="CLIP weights, for a generator trained on CLIP features",
-    )
     ev.add_argument("--out", type=Path, default=None, help="write the results as JSON")
     ev.set_defaults(func=run_eval)
 
@@ -169,9 +156,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
     if args.repeats < 1:
         raise ConfigError(f"--repeats must be at least 1, got {args.repeats}")
-    generator = generate.load_generator_source(args.workdir, checkpoint=args.checkpoint)
-    tokenizer = generate.load_tokenizer_source(args.tokenizer)
-    encoder, _ = generate.resolve_text_encoder(generator, args.text_features_encoder, args.clip)
+    generator, tokenizer, encoder, _ = generation_models(args)
     results = generate.evaluate_generator(
         generator,
         tokenizer,

@@ -13,7 +13,7 @@ from typing import Protocol
 import jax
 from jax.sharding import Mesh
 
-from bmocap_jax.errors import DataError
+from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.infra import sharding
 from bmocap_jax.infra.logging import JsonlLogger
 
@@ -30,6 +30,17 @@ def _put(batch: dict, mesh: Mesh) -> dict:
     """Arrays split over the mesh along their leading (batch) axis; scalars replicated."""
     split, repl = sharding.batch_sharded(mesh), sharding.replicated(mesh)
     return jax.tree.map(lambda x: jax.device_put(x, split if x.ndim else repl), batch)
+
+
+def check_steps(steps: int, start: int | None, workdir: Path) -> None:
+    """run.steps must be at least 1, and not below the step a resumed run is already at."""
+    if steps < 1:
+        raise ConfigError(f"run.steps (--steps) must be at least 1, got {steps}")
+    if start is not None and steps < start:
+        raise ConfigError(
+            f"run.steps (--steps) {steps} is below step {start}, where the run in {workdir} "
+            "already is; give at least that many steps"
+        )
 
 
 def run_steps(

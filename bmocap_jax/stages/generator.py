@@ -240,6 +240,7 @@ def train(
             what = checkpointing.describe_folder(workdir) or "not a generator run"
             raise DataError(f"{workdir}: {what}, not a generator run; choose another --workdir")
         config_base.check_same_model(saved["generator"], cfg, str(workdir))
+        loop.check_steps(cfg.run.steps, start, workdir)
         if saved.get("tokenizer_hash") != tokenizer_hash:
             raise DataError(
                 f"{workdir}: the run was trained on tokens of another tokenizer "

@@ -84,17 +84,6 @@ def load_training_data(
     )
 
 
-def check_steps(steps: int, start: int | None, workdir: Path) -> None:
-    """run.steps must be at least 1, and not below the step a resumed run is already at."""
-    if steps < 1:
-        raise ConfigError(f"run.steps (--steps) must be at least 1, got {steps}")
-    if start is not None and steps < start:
-        raise ConfigError(
-            f"run.steps (--steps) {steps} is below step {start}, where the run in {workdir} "
-            "already is; give at least that many steps"
-        )
-
-
 def _batch_iterator(data: TrainingData, cfg: TokenizerConfig):
     ds = pipelines.training_batches(
         data.real,
@@ -204,7 +193,7 @@ def train(
     `max_steps` stops early (the schedule still follows cfg.run.steps) - used to test resuming.
     """
     workdir = Path(workdir)
-    check_steps(cfg.run.steps, None, workdir)
+    loop.check_steps(cfg.run.steps, None, workdir)
     data = load_training_data(
         Path(real_root), None if synthetic_root is None else Path(synthetic_root), cfg, strict
     )
@@ -227,7 +216,7 @@ def train(
     start = ckpt.latest_step()
     data_state = None
     if start is not None:
-        check_steps(cfg.run.steps, start, workdir)
+        loop.check_steps(cfg.run.steps, start, workdir)
         saved = ckpt.read_config(start)
         config_base.check_same_model(saved, cfg, str(workdir))
         tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)

@@ -118,17 +118,6 @@ def load_trajectory_model(workdir: str | Path, step: int | None = None) -> Traje
 # Training
 
 
-def _check_steps(total: int, start: int | None, workdir: Path) -> None:
-    """run.steps must be at least 1, and not below the step a resumed run is already at."""
-    if total < 1:
-        raise ConfigError(f"run.steps (--steps) must be at least 1, got {total}")
-    if start is not None and total < start:
-        raise ConfigError(
-            f"run.steps (--steps) {total} is below step {start}, where the run in {workdir} "
-            "already is; give at least that many steps"
-        )
-
-
 @lru_cache(maxsize=4)
 def _jitted_step(model_cfg, loss_cfg, optim_cfg, total_steps: int, seed: int, n_dev: int):
     """The jitted, sharded train step, cached on the frozen configs it depends on (resuming in
@@ -164,7 +153,7 @@ def train(
     """
     steps.check_model_config(cfg.model)
     workdir = Path(workdir)
-    _check_steps(cfg.run.steps, None, workdir)
+    loop.check_steps(cfg.run.steps, None, workdir)
     data = load_training_data(Path(data_root), cfg, strict)
     report = data.report["clips_report"]
     message = pipelines.skip_message(report, str(workdir / "run.json"))
@@ -194,7 +183,7 @@ def train(
     )
     start = ckpt.latest_step()
     if start is not None:
-        _check_steps(cfg.run.steps, start, workdir)
+        loop.check_steps(cfg.run.steps, start, workdir)
         config_base.check_same_model(ckpt.read_config(start), cfg, str(workdir))
         tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)
         state, normalizer = tree["train_state"], tree["normalizer"]

@@ -20,7 +20,6 @@ from bmocap_jax.cli.main import main
 from bmocap_jax.data import humanml3d as layout
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.stages import synth
-from bmocap_jax.stages import tokenizer as tokenizer_stage
 
 GOOD = ("c0", "c1", "c2")
 SHORT = "short"  # 1 frame: too short for every command
@@ -129,9 +128,11 @@ def test_bad_overrides_are_refused_before_anything_is_written(
 
 
 def test_resumed_training_refuses_fewer_steps_than_it_has(tmp_path):
+    from bmocap_jax.infra import loop
+
     with pytest.raises(ConfigError, match="run.steps .--steps. 5 is below step 8"):
-        tokenizer_stage.check_steps(5, 8, tmp_path)
-    tokenizer_stage.check_steps(8, 8, tmp_path)  # already there: nothing to do, no error
+        loop.check_steps(5, 8, tmp_path)
+    loop.check_steps(8, 8, tmp_path)  # already there: nothing to do, no error
 
 
 # --------------------------------------------------------------------------------------------

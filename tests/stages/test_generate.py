@@ -385,6 +385,9 @@ def test_training_keeps_the_best_fid_checkpoint_across_a_resume(setup, tmp_path)
         driver.load_generator_source(root / "missing.pth", checkpoint="best_fid")
     with pytest.raises(DataError, match="generator \\(best_fid\\)"):
         gen_stage.load_generator(setup["gen_dir"], checkpoint="best_fid")
+    fewer = gc.get_config("cpu_small", GENERATOR + ["model.num_codes=32", "run.steps=3"])
+    with pytest.raises(ConfigError, match="run.steps .--steps. 3 is below step 6"):
+        gen_stage.train(fewer, wd, root / "tokens", root / "text", progress=False)
     with pytest.raises(DataError, match="tokenizer workdir, not a generator run"):
         gen_stage.train(cfg, setup["tok_dir"], root / "tokens", root / "text", progress=False)
 
