@@ -48,7 +48,7 @@ def worker_jax(args) -> dict:
 
     cfg = tc.apply_overrides(tc.PAPER, [f"model.num_codes={args.codes}"])
     model = steps.build_model(cfg.model, cfg.quantizer)
-    tx = steps.make_optimizer(cfg.optim)
+    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
     state = steps.init_state(model, tx, 0, args.window)
     step = jax.jit(
         partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=0), donate_argnums=0

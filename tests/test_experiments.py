@@ -52,7 +52,7 @@ def test_first_member_runs_at_tiny_size(path, toy_root, tmp_path):
     # the embedded data stands in for both sources (any HumanML3D-layout folder works as synthetic)
     rows = sweep.run_sweep(path, tmp_path / "run", toy_root, toy_root, eval_splits=["val"],
                            extra_overrides=TINY, only=[0], progress=False)
-    assert len(rows) == 1 and rows[0]["mpjpe_mm[val]"] > 0
+    assert len(rows) == 1 and rows[0]["mpjpe_global_mm[val]"] > 0
 
 
 def test_a_bad_override_names_the_field():

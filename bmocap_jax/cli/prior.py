@@ -4,6 +4,8 @@
         POSES (N, 3, 17) or (3, 17): the prior's own joint order, rows x, y, z -> (N, 16) bool
     bmocap prior check JOINTS.npy --skeleton humanml22 --prior-dir DIR --out FLAGS.npy
         JOINTS (N, 22, 3) poses or a (T, 22, 3) clip -> (N, 13) bool flags for B0..B12
+        [--check-mode calibrated|uncalibrated|no-feet] (default calibrated: the SMPL knee
+        calibration; docs/synthesis.md#knee-calibration-and-check-modes)
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     check.add_argument("--collar-rule", choices=prior_lib.COLLAR_RULES, default="valid",
                        help="humanml22: how B1/B4 (collar->shoulder) are judged (default: valid)")
+    check.add_argument("--check-mode", choices=prior_lib.CHECK_MODES,
+                       default=prior_lib.DEFAULT_CHECK_MODE,
+                       help="humanml22: how the legs are judged: calibrated (the HumanML3D knee "
+                       "calibration, default), uncalibrated, or no-feet (feet not checked)")
     check.add_argument("--head-bone", choices=prior_lib.HEAD_BONES, default="neck",
                        help="humanml22: test neck->head (default) or spine3->head")
     add_prior_arguments(check)
@@ -37,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    prior = prior_from_args(args)
+    prior = prior_lib.with_check_mode(prior_from_args(args), args.check_mode)
     report = pose_prior.check_pose_file(
         args.poses, args.out, args.skeleton, prior, args.collar_rule, args.head_bone
     )
@@ -47,9 +53,11 @@ def run_check(args: argparse.Namespace) -> int:
         for name, share in report["bones"].items():
             print(f"  {name:8s} {100 * share:6.1f}% valid")
         return 0
+    offsets = "/".join(f"{v:.1f}" for v in report["knee_offset_deg"])
+    knees = f", knee offsets R/L {offsets} deg" if args.check_mode == "calibrated" else ""
     print(
         f"wrote {args.out}: flags {report['flags_shape']} for B0..B12 ({prior.name}, "
-        f"collars: {args.collar_rule}, "
+        f"check mode: {args.check_mode}{knees}, collars: {args.collar_rule}, "
         f"head: {args.head_bone})"
     )
     print("score histogram (valid bones of 13):")

@@ -53,7 +53,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--shard-clips",
         type=positive_int,
         default=None,
-        help="source clips per shard, >= 1 (default 32)",
+        help="source clips per shard, >= 1 (default 32; rounded up to whole groups)",
+    )
+    p.add_argument(
+        "--group-clips",
+        type=positive_int,
+        default=None,
+        help="source clips evolved together as one largefiles group, >= 1 (default 16)",
     )
     add_strict_argument(p)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -69,6 +75,7 @@ def resolve_config(args: argparse.Namespace) -> synth.SynthConfig:
         ("seed", args.seed),
         ("split", args.split),
         ("shard_clips", args.shard_clips),
+        ("synthesis.group_clips", args.group_clips),
     ):
         if value is not None:
             overrides.append(f"{name}={value}")
@@ -108,6 +115,9 @@ def run(args: argparse.Namespace) -> int:
             f"the {summary['source_frames']} source frames) to {args.out}; "
             f"retention {summary['retention']:.2%}"
         )
+        if "physics" in summary:
+            print("physics of the synthetic clips vs the source clips:")
+            print(summary["physics"]["markdown"], end="")
     else:
         print(
             f"{summary['complete_shards']}/{summary['shards']} shards complete in {args.out}; "

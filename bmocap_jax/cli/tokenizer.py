@@ -39,6 +39,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--steps", type=positive_int, default=None, help="shorthand for --set run.steps=N (N >= 1)"
     )
     train.add_argument("--seed", type=int, default=None, help="shorthand for --set run.seed=S")
+    train.add_argument(
+        "--meta", type=Path, default=None,
+        help="T2M-GPT's meta folder (mean.npy, std.npy) to normalise with; shorthand for "
+        "--set data.meta=DIR (without it the evaluator-style statistics are derived from "
+        "DATA's Mean/Std; which was used is recorded in WORKDIR/run.json)",
+    )
     add_strict_argument(train)
     train.set_defaults(func=run_train)
 
@@ -52,7 +58,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument(
         "--evaluator", type=Path, default=None, help="an evaluator (adds reconstruction FID)"
     )
-    ev.add_argument("--seed", type=int, default=0, help="seed of the evaluator's batch shuffles")
+    ev.add_argument("--seed", type=int, default=0,
+                    help="seed of the evaluation crops and the evaluator's batch shuffles")
+    ev.add_argument(
+        "--crops", choices=driver.CROP_MODES, default="whole",
+        help="whole: every clip whole (the paper's MPJPE); eval: T2M-GPT's evaluation crops of "
+        "the captioned clips, each reconstructed on its own (MPJPE and FID on the same crops)",
+    )
     ev.set_defaults(func=run_eval)
 
     enc = cmds.add_parser(
@@ -98,6 +110,8 @@ def resolve_config(args: argparse.Namespace) -> tokenizer_config.TokenizerConfig
         overrides.append(f"run.steps={args.steps}")
     if args.seed is not None:
         overrides.append(f"run.seed={args.seed}")
+    if getattr(args, "meta", None) is not None:
+        overrides.append(f"data.meta={args.meta}")
     return tokenizer_config.get_config(args.config, overrides)
 
 
@@ -135,8 +149,12 @@ def _markdown(result: dict) -> str:
     for key in (
         "clips",
         "frames",
+        "crops",
         "mpjpe_mm",
+        "mpjpe_global_mm",
         "mpjpe_root_aligned_mm",
+        "mpjpe_true_root_mm",
+        "root_fde_mm",
         "utilization",
         "perplexity",
         "fid",
@@ -155,10 +173,10 @@ def _markdown(result: dict) -> str:
 
 def run_eval(args: argparse.Namespace) -> int:
     tokenizer = driver.load_tokenizer(args.workdir)
-    result = driver.evaluate(tokenizer, args.data, args.split)
+    result = driver.evaluate(tokenizer, args.data, args.split, crops=args.crops, seed=args.seed)
     if args.evaluator is not None:
         fid = driver.reconstruction_fid(
-            tokenizer, args.evaluator, args.data, args.split, seed=args.seed
+            tokenizer, args.evaluator, args.data, args.split, seed=args.seed, crops=args.crops
         )
         result.update({k: v for k, v in fid.items() if k != "evaluation"})
         result["fid_evaluation"] = fid["evaluation"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from bmocap_jax.configs.base import (
     NON_EMPTY,
+    NON_NEGATIVE,
     NON_NEGATIVE_INT,
     POSITIVE,
     POSITIVE_INT,
@@ -21,6 +22,7 @@ from bmocap_jax.configs.base import (
 SYNTHESIS_PARAMS = "bmocap_jax.synthesis.pipeline.SynthesisParams"
 SYNTH_CONFIG = "bmocap_jax.stages.synth.SynthConfig"
 FEATURE_MODES = ("reference", "corrected")  # features.humanml3d.MODES (a test keeps them equal)
+HEIGHTS = ("ground", "trajectory", "fixed")  # synthesis.pipeline.HEIGHTS (a test keeps them equal)
 
 register_constraints(
     SYNTHESIS_PARAMS,
@@ -35,5 +37,8 @@ register_constraints(
     min_source_poses=POSITIVE_INT,
     max_source_poses=POSITIVE_INT,
     mode=one_of(*FEATURE_MODES),
+    height=one_of(*HEIGHTS),
+    group_clips=POSITIVE_INT,
+    max_stance_speed=NON_NEGATIVE,
 )
 register_constraints(SYNTH_CONFIG, split=NON_EMPTY, shard_clips=POSITIVE_INT, seed=NON_NEGATIVE_INT)

@@ -2,9 +2,14 @@
 
 `paper`: T2M-GPT's published VQ recipe with the paper's changes: width = code dim = 512,
 K = 2048, depth 3, dilation growth 3, downsampling 4; AdamW 2e-4 (betas 0.9/0.99, no weight
-decay), 1000 warm-up steps then x0.05 at step 200k (T2M-GPT's milestone; the paper states only
-the total); batch 256 windows of 64 frames; smooth-L1 + 0.5 x ric + 0.02 x commitment;
-500k iterations (the paper's ablation setting); real:synthetic 1:2 (the final model).
+decay); batch 256 windows of 64 frames; smooth-L1 + 0.5 x ric + 0.02 x commitment; T2M-GPT's
+normalisation (its meta mean/std, or the same rule applied to the dataset's Mean/Std: root and
+foot-contact std / 5); 500k iterations (the paper's ablation setting); real:synthetic 1:2 (the
+final model). The schedule: 1000 warm-up steps inside the 500k, then x0.05 at 2/3 of the run.
+The paper states only the total; 2/3 is T2M-GPT's proportion (its milestone 200k of 300k
+iterations, warm-up counted outside them). T2M-GPT's own reading stays available:
+`--set optim.milestone_fractions=[] --set optim.milestones=[200000]` (with run.steps=300999
+for its warm-up + 300k); keeping milestone 200k in a 500k run would leave 300k steps at 1e-5.
 `cpu_small`: the same recipe at widths and steps that train on a 2-core CPU in minutes (width
 128, depth 2, K 512, batch 32, 2000 steps, dead-code threshold scaled to the batch).
 """
@@ -18,6 +23,7 @@ from bmocap_jax.configs.base import (
     NON_EMPTY,
     NON_NEGATIVE,
     NON_NEGATIVE_INT,
+    POSITIVE,
     POSITIVE_INT,
     PROBABILITY,
     Rule,
@@ -31,9 +37,12 @@ from bmocap_jax.configs.base import (
     to_dict,  # noqa: F401
 )
 
-# tokenizer.encdec.ACTIVATIONS, tokenizer.losses.RECONSTRUCTION (a test keeps them equal)
+# tokenizer.encdec.ACTIVATIONS, tokenizer.losses.RECONSTRUCTION, .WEIGHTINGS (a test keeps
+# them equal)
 ACTIVATIONS = ("relu", "silu", "gelu")
 RECONSTRUCTIONS = ("l1_smooth", "l2", "l1")
+WEIGHTINGS = ("reconstruction", "all", "latents", "balanced")
+FRACTION = Rule(lambda v: 0 < v <= 1, "a fraction in (0, 1]")
 
 
 def _is_ratio(text: str) -> bool:
@@ -81,20 +90,25 @@ class QuantizerConfig:
 
 @constraints(
     reconstruction=one_of(*RECONSTRUCTIONS), alpha=NON_NEGATIVE, beta=NON_NEGATIVE,
-    real_weight=NON_NEGATIVE, synthetic_weight=NON_NEGATIVE,
+    real_weight=NON_NEGATIVE, synthetic_weight=NON_NEGATIVE, weighting=one_of(*WEIGHTINGS),
 )
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
     reconstruction: str = "l1_smooth"
     alpha: float = 0.5  # weight of the ric (joint position) term
     beta: float = 0.02  # commitment weight
-    real_weight: float = 1.0  # per-window loss weight of real windows
+    real_weight: float = 1.0  # per-window weight of real windows
     synthetic_weight: float = 1.0  # ... and of synthetic windows
+    # which terms the source weights reach (tokenizer.losses.source_weights): 'reconstruction'
+    # (the recon + ric terms), 'all' (also commitment and EMA), 'latents' (commitment and EMA
+    # only), 'balanced' (each source half of every term, whatever the ratio; ignores the weights)
+    weighting: str = "reconstruction"
 
 
 @constraints(
     lr=NON_NEGATIVE, b1=BELOW_ONE, b2=BELOW_ONE, weight_decay=NON_NEGATIVE,
     warmup_steps=NON_NEGATIVE_INT, milestones=each(NON_NEGATIVE_INT), gamma=NON_NEGATIVE,
+    milestone_fractions=each(FRACTION),
 )
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
@@ -103,13 +117,17 @@ class OptimConfig:
     b2: float = 0.99
     weight_decay: float = 0.0
     warmup_steps: int = 1000
-    milestones: tuple[int, ...] = (200_000,)
+    # lr x gamma at each milestone: fractions of run.steps (the paper-faithful reading) plus any
+    # absolute steps (T2M-GPT's reading: milestones=[200000] in its 300k-step run)
+    milestone_fractions: tuple[float, ...] = (2 / 3,)
+    milestones: tuple[int, ...] = ()
     gamma: float = 0.05
 
 
 @constraints(
     window=POSITIVE_INT, batch_size=POSITIVE_INT, ratio=RATIO, split=NON_EMPTY,
     normalization=one_of("dataset", "evaluator"), synthetic_split=NON_EMPTY,
+    feat_bias=POSITIVE,
 )
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
@@ -117,9 +135,12 @@ class DataConfig:
     batch_size: int = 256
     ratio: str = "1:2"  # real:synthetic windows; '1:0' = real only
     split: str = "train"
-    normalization: str = (
-        "dataset"  # 'dataset': the real data's Mean/Std; 'evaluator': std/5 on root+contacts
-    )
+    # 'evaluator' (T2M-GPT): the meta mean/std when `meta` names a folder, else the real data's
+    # Mean/Std with the root [0:4] and foot-contact [259:263] std divided by feat_bias;
+    # 'dataset': the real data's Mean/Std as they are
+    normalization: str = "evaluator"
+    meta: str = ""  # a folder with T2M-GPT's meta mean.npy/std.npy ('' = derive them)
+    feat_bias: float = 5.0
     synthetic_split: str = "all"
 
 
@@ -156,7 +177,7 @@ CPU_SMALL = TokenizerConfig(
     # T2M-GPT's dead-code threshold (1 hit per batch of 256 x 16 latents) scaled to this batch
     # of 32 x 16: with 1.0 most codes would be reset at every step.
     quantizer=QuantizerConfig(reset_threshold=0.125),
-    optim=OptimConfig(lr=1e-3, warmup_steps=100, milestones=(1_600,), gamma=0.2),
+    optim=OptimConfig(lr=1e-3, warmup_steps=100, milestone_fractions=(0.8,), gamma=0.2),
     data=DataConfig(batch_size=32, ratio="1:0"),
     run=RunConfig(steps=2_000, log_every=50, checkpoint_every=500),
 )

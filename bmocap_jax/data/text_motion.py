@@ -448,13 +448,19 @@ class TextMotionEvalSource:
         p_off, p_m = crop_window(x.shape[0], coin, offset_u, self.unit_length)
         return x[p_off : p_off + p_m], p_m
 
+    def crop(self, index: int) -> tuple[int, int]:
+        """(offset into the item's time range, length) of item `index`'s crop in this repeat."""
+        item = self.items[index]
+        _, coin, offset_u = self.draws(index)
+        return crop_window(item.stop - item.start, coin, offset_u, self.unit_length)
+
     def __getitem__(self, index: int) -> dict:
         index = int(index)
         item = self.items[index]
         cap, coin, offset_u = self.draws(index)
         word_ids, pos_ids, sent_len = self._text(index, cap)
         clip = np.asarray(self.features[item.clip_id])[item.start : item.stop]
-        offset, m = crop_window(clip.shape[0], coin, offset_u, self.unit_length)
+        offset, m = self.crop(index)
         out = {
             "index": np.int32(index),
             "caption_index": np.int32(cap),

@@ -9,6 +9,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from bmocap_jax.skeleton import topology as topo
 
@@ -128,3 +129,55 @@ def summarize(per_clip: dict[str, Array]) -> dict[str, float]:
         )
         out["contact_steps"] = int(total)
     return out
+
+
+COMPARED = ("foot_skating", "foot_skating_pooled", "contact_slide_speed", "penetration",
+            "max_penetration", "floating")
+CLIP_BATCH = 64  # clips per call of `clip_set_metrics` (padded: few compiled shapes)
+
+
+def clip_set_metrics(clips, floor: float = 0.0, fps: float = topo.FPS) -> dict[str, float]:
+    """`summarize`d measures of a list of (T_i, 22, 3) clips of any lengths (height contact rule).
+
+    Clips are padded to a multiple of 64 frames and batched CLIP_BATCH at a time with a mask.
+    """
+    clips = [np.asarray(c, np.float32) for c in clips if len(c) >= 2]
+    if not clips:
+        return {}
+    length = -(-max(len(c) for c in clips) // 64) * 64
+    parts: dict[str, list] = {}
+    for start in range(0, len(clips), CLIP_BATCH):
+        chunk = clips[start : start + CLIP_BATCH]
+        joints = np.zeros((CLIP_BATCH, length, topo.NUM_JOINTS, 3), np.float32)
+        mask = np.zeros((CLIP_BATCH, length), bool)
+        for i, c in enumerate(chunk):
+            joints[i, : len(c)], joints[i, len(c) :] = c, c[-1]
+            mask[i, : len(c)] = True
+        out = physics_metrics(joints, mask, floor=floor, fps=fps)
+        for k, v in out.items():
+            parts.setdefault(k, []).append(np.asarray(v)[: len(chunk)])
+    return summarize({k: jnp.asarray(np.concatenate(v)) for k, v in parts.items()})
+
+
+def compare_sets(real: dict[str, float], synthetic: dict[str, float]) -> dict[str, dict]:
+    """Per measure of COMPARED: {"real", "synthetic", "ratio"} (ratio = synthetic / real; None
+    where the real value is 0)."""
+    out = {}
+    for k in COMPARED:
+        if k in real and k in synthetic:
+            r, s = float(real[k]), float(synthetic[k])
+            out[k] = {"real": r, "synthetic": s, "ratio": s / r if r > 0 else None}
+    return out
+
+
+def format_comparison(table: dict[str, dict], target: float = 1.5) -> str:
+    """The comparison as a Markdown table, with whether synthetic <= target x real."""
+    lines = ["| measure | real | synthetic | synthetic / real | within "
+             f"{target:g}x |", "|---|---:|---:|---:|---|"]
+    for k, row in table.items():
+        ratio = row["ratio"]
+        ok = row["synthetic"] <= target * row["real"]
+        shown = "n/a" if ratio is None else f"{ratio:.2f}"
+        lines.append(f"| {k} | {row['real']:.4f} | {row['synthetic']:.4f} | {shown} | "
+                     f"{'yes' if ok else 'no'} |")
+    return "\n".join(lines) + "\n"

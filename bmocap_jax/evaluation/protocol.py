@@ -55,6 +55,11 @@ def _embed_mm(evaluator: EmbeddingModel, samples: Sequence[np.ndarray]) -> np.nd
     return evaluator.embed_motion_batch_normalized(padded, lengths)
 
 
+def unit_length(evaluator: EmbeddingModel) -> int:
+    """Frames per step of the evaluator's motion encoder (crop lengths are multiples of it)."""
+    return int(getattr(getattr(evaluator, "model", None), "unit_length", tm.UNIT_LENGTH))
+
+
 def evaluate(
     evaluator: EmbeddingModel,
     items: Sequence[tm.EvalItem],
@@ -84,7 +89,7 @@ def evaluate(
     n_used = (n // batch_size) * batch_size
     if n_used == 0:
         raise ValueError(f"{n} evaluation items: need at least one batch of {batch_size}")
-    unit = int(getattr(getattr(evaluator, "model", None), "unit_length", tm.UNIT_LENGTH))
+    unit = unit_length(evaluator)
     mm_embs = None
     if mm_samples:
         mm_embs = {}

@@ -17,6 +17,7 @@ import optax
 from bmocap_jax import rng
 from bmocap_jax.configs.generator import ModelConfig, OptimConfig
 from bmocap_jax.generator import gpt
+from bmocap_jax.infra import schedules
 from bmocap_jax.infra.state import TrainState
 
 Array = jax.Array
@@ -33,13 +34,7 @@ def build_model(cfg: ModelConfig) -> gpt.Text2MotionTransformer:
 
 def learning_rate_schedule(cfg: OptimConfig):
     """lr, then x gamma at each milestone (T2M-GPT's MultiStepLR; no warm-up)."""
-    milestones = jnp.asarray(cfg.milestones or (2**31 - 1,), jnp.int32)
-
-    def schedule(step):
-        decays = jnp.sum(jnp.asarray(step, jnp.int32) >= milestones)
-        return cfg.lr * cfg.gamma ** decays.astype(jnp.float32)
-
-    return schedule
+    return schedules.warmup_multistep(cfg.lr, 0, cfg.milestones, cfg.gamma)
 
 
 def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:

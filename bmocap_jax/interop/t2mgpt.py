@@ -359,13 +359,13 @@ def load_vqvae(path: str | Path, *, meta: str | Path | None = None, dilation_gro
     if path.is_dir():
         vq = _read_vq_folder(path, ema_count)
         if meta is not None:
-            vq.normalizer = _normalizer_from_meta(Path(meta), vq.config.model.input_dim)
+            vq.normalizer = normalizer_from_meta(Path(meta), vq.config.model.input_dim)
         return vq
     sd = load_state_dict(path, VQ_KEY)
     converted, cfg = convert_vq_state_dict(
         sd, str(path), dilation_growth=dilation_growth, activation=activation
     )
-    norm = None if meta is None else _normalizer_from_meta(Path(meta), cfg.input_dim)
+    norm = None if meta is None else normalizer_from_meta(Path(meta), cfg.input_dim)
     info = {
         "source": _source(path, VQ_KEY, len(sd)),
         "assumed": {"dilation_growth": dilation_growth, "activation": activation},
@@ -480,7 +480,8 @@ def _check_tree(params: dict, abstract: dict, where: Path) -> None:
     check_state_dict(got, flat_shapes(abstract), str(where))
 
 
-def _normalizer_from_meta(meta_dir: Path, dim: int) -> Normalizer:
+def normalizer_from_meta(meta_dir: Path, dim: int) -> Normalizer:
+    """T2M-GPT's meta mean.npy/std.npy (the evaluator download) as a Normalizer, checked."""
     mean, std = load_meta_stats(meta_dir)
     if mean.shape != (dim,) or std.shape != (dim,):
         raise DataError(f"{meta_dir}: mean/std shapes {mean.shape}/{std.shape}, expected ({dim},)")
@@ -565,7 +566,7 @@ def convert(
         }
     if meta is not None:
         dim = manifest["vqvae"]["model"]["input_dim"] if manifest.get("vqvae") else 263
-        norm = _normalizer_from_meta(Path(meta), dim)
+        norm = normalizer_from_meta(Path(meta), dim)
         writes.append(
             (
                 NORMALIZER_FILE,

@@ -378,10 +378,14 @@ def stage_synthesis(ctx: DemoContext) -> dict:
         "retention",
         "growth_per_generation",
     )
+    physics = summary.get("physics", {})
     return {
         "dataset": str(out),
         "generations": sizes["generations"],
+        "height": cfg.synthesis.height,
+        "group_clips": cfg.synthesis.group_clips,
         **{k: summary[k] for k in keep},
+        "physics": {k: physics[k] for k in ("table", "markdown") if k in physics},
     }
 
 
@@ -469,24 +473,26 @@ def _train_tokenizer(ctx: DemoContext, name: str, synthetic: Path | None, ratio:
             f"run.seed={ctx.seed}",
             f"run.checkpoint_every={steps}",
             "run.log_every=20",
-            f"optim.milestones=[{int(steps * 0.8)}]",
             *sizes["tokenizer_overrides"],
         ],
     )
     workdir = ctx.out / "tokenizers" / name
     driver.train(cfg, workdir, ctx.data, synthetic, progress=True)
     tokenizer = driver.load_tokenizer(workdir)
-    out = {"workdir": str(workdir), "steps": steps, "ratio": ratio}
+    from bmocap_jax.evaluation.reconstruction import ERROR_NAMES
+
+    out = {"workdir": str(workdir), "steps": steps, "ratio": ratio,
+           "normalization": fileio.read_json(workdir / "run.json")["normalization"]}
+    keys = (*ERROR_NAMES, "mpjpe_mm", "utilization", "perplexity", "clips")
     for split in ("test", "ood"):
         result = driver.evaluate(tokenizer, ctx.data, split)
-        out[split] = {
-            k: result[k]
-            for k in ("mpjpe_mm", "mpjpe_root_aligned_mm", "utilization", "perplexity", "clips")
-        }
+        out[split] = {k: result[k] for k in keys}
+        crops = driver.evaluate(tokenizer, ctx.data, split, crops="eval", seed=ctx.seed)
+        out[f"{split}_eval_crops"] = {k: crops[k] for k in keys}
     evaluator = getattr(ctx, "evaluator", None)
     if evaluator is not None:
         fid = driver.reconstruction_fid(
-            tokenizer, evaluator, ctx.data, "test", seed=ctx.seed, repeats=5
+            tokenizer, evaluator, ctx.data, "test", seed=ctx.seed, repeats=5, crops="eval"
         )
         out["test"]["fid"] = fid["fid"]
         out["test"]["r_precision_top1"] = fid["r_precision_top1"]
@@ -677,42 +683,73 @@ def _summary_tables(ctx: DemoContext) -> list[str]:
             f"{s['motions']} motions, {s['frames']} frames from {s['source_clips']} source "
             f"clips ({s['multiplier_achieved']:.2f}x their frames); "
             f"{s['generations']} generations, prior retention "
-            f"{s['retention']:.1%}, growth per generation {s['growth_per_generation']}",
+            f"{s['retention']:.1%}, growth per generation {s['growth_per_generation']}; "
+            f"largefiles groups of {s.get('group_clips', 1)} clips, root height: "
+            f"{s.get('height', 'fixed')}",
             "",
         ]
+        if s.get("physics", {}).get("markdown"):
+            lines += ["Physical plausibility, synthetic vs the real source clips "
+                      "(target: synthetic within 1.5x of real):", "",
+                      s["physics"]["markdown"], ""]
     if ctx.coverage_markdown:
         lines += ["## Per-bone coverage, synthetic vs real", "", ctx.coverage_markdown, ""]
     toks = [(k, v) for k, v in r.items() if k.startswith("tokenizer_")]
     if toks:
-        lines += [
-            "## Tokenizers: real only vs real + synthetic",
-            "",
-            "MPJPE in mm over whole clips: global positions (the paper's definition; "
-            "root drift over a clip counts) and root-aligned (the pose alone). "
-            "Held-out families never appear in training.",
-            "",
-            "| tokenizer | ratio | MPJPE test | root-aligned test | MPJPE held-out | "
-            "root-aligned held-out | "
-            "utilisation test | perplexity test | FID test | R-precision top-1 test |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for name, v in toks:
-            te, ood = v["test"], v["ood"]
-            lines.append(
-                f"| {name[10:]} | {v['ratio']} | {te['mpjpe_mm']:.1f} | "
-                f"{te['mpjpe_root_aligned_mm']:.1f} | "
-                f"{ood['mpjpe_mm']:.1f} | {ood['mpjpe_root_aligned_mm']:.1f} | "
-                f"{te['utilization']:.1%} | "
-                f"{te['perplexity']:.1f} | {_fmt(te.get('fid', '-'))} | "
-                f"{_fmt(te.get('r_precision_top1', '-'))} |"
-            )
-        lines.append("")
+        lines += _tokenizer_tables(toks)
     lines += _generator_table(r)
     figs = sorted(
         str(p.relative_to(ctx.out)) for p in ctx.out.rglob("*") if p.suffix in (".png", ".gif")
     )
     lines += ["## Figures", ""] + [f"- `{f}`" for f in figs] + [""]
     return lines
+
+
+def _normalization_label(record: dict) -> str:
+    if record.get("mode") == "dataset":
+        return "dataset Mean/Std"
+    if record.get("source") == "meta files":
+        return "T2M-GPT meta files"
+    return f"T2M-GPT rule (root, contacts std / {record.get('feat_bias', 5):g})"
+
+
+def _tokenizer_tables(toks: list[tuple[str, dict]]) -> list[str]:
+    lines = [
+        "## Tokenizers: real only vs real + synthetic",
+        "",
+        "Reconstruction errors in mm (docs/tokenizer.md, \"MPJPE\"): global (the paper's "
+        "number; root drift over a clip counts), root-aligned (the pose alone), with the true "
+        "root channels (the body on the true trajectory) and the root's final displacement; "
+        "whole clips and T2M-GPT's evaluation crops (each crop reconstructed on its own). "
+        "Held-out families never appear in training.",
+        "",
+        "| tokenizer | ratio | split | global | root-aligned | true root | root FDE | "
+        "global, eval crops | root-aligned, eval crops |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, v in toks:
+        for split, label in (("test", "test"), ("ood", "held-out")):
+            e, c = v[split], v.get(f"{split}_eval_crops", {})
+            lines.append(
+                f"| {name[10:]} | {v['ratio']} | {label} | {e['mpjpe_global_mm']:.1f} | "
+                f"{e['mpjpe_root_aligned_mm']:.1f} | {e['mpjpe_true_root_mm']:.1f} | "
+                f"{e['root_fde_mm']:.1f} | {_fmt(c.get('mpjpe_global_mm', '-'), 4)} | "
+                f"{_fmt(c.get('mpjpe_root_aligned_mm', '-'), 3)} |"
+            )
+    lines += [
+        "",
+        "| tokenizer | normalisation | utilisation test | perplexity test | "
+        "reconstruction FID test (eval crops) | R-precision top-1 test |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for name, v in toks:
+        te = v["test"]
+        lines.append(
+            f"| {name[10:]} | {_normalization_label(v.get('normalization', {}))} | "
+            f"{te['utilization']:.1%} | {te['perplexity']:.1f} | {_fmt(te.get('fid', '-'))} | "
+            f"{_fmt(te.get('r_precision_top1', '-'))} |"
+        )
+    return lines + [""]
 
 
 def _ci(entry: dict | None) -> str:

@@ -224,7 +224,8 @@ def check_pose_file(
     head_bone: str = "neck",
 ) -> dict:
     """Per-bone validity flags of the poses in a .npy file, written to `out`; returns a report
-    (flags shape, share of poses valid per bone, and for humanml22 the 0..13 score histogram)."""
+    (flags shape, share of poses valid per bone, and for humanml22 the 0..13 score histogram and
+    the prior's check mode and knee offsets)."""
     from bmocap_jax.data.humanml3d import load_npy
     from bmocap_jax.skeleton.bones import LIMB_NAMES
 
@@ -254,4 +255,6 @@ def check_pose_file(
     hist = prior_lib.score_histogram(flags.sum(axis=1))
     bones = {f"B{b} {name}": float(flags[:, b].mean()) for b, name in enumerate(LIMB_NAMES)}
     return {"flags_shape": flags.shape, "histogram": [int(h) for h in hist],
-            "all_valid": float(hist[-1] / max(len(flags), 1)), "bones": bones}
+            "all_valid": float(hist[-1] / max(len(flags), 1)), "bones": bones,
+            "check_mode": prior.check_mode,
+            "knee_offset_deg": [float(v) for v in np.degrees(np.asarray(prior.knee_offset))]}

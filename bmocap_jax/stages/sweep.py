@@ -4,7 +4,8 @@ An experiment file defines `get_config()` (the base TokenizerConfig) and `sweep(
 override dicts, e.g. {"model.num_codes": 4096, "data.ratio": "1:2"}). Each member runs in
 WORKDIR/<name>-<hash of its overrides>, with an explicit seed stored in member.json; running the
 sweep again resumes unfinished members and reproduces finished ones bit for bit (same machine).
-Results (MPJPE per evaluation split, utilisation, perplexity) are gathered in results.md/.csv/.json.
+Results (the reconstruction errors per evaluation split, utilisation, perplexity, code use
+over training) are gathered in results.md/.csv/.json.
 """
 
 from __future__ import annotations
@@ -17,10 +18,13 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from bmocap_jax import fileio
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.configs.tokenizer import TokenizerConfig
 from bmocap_jax.errors import ConfigError
+from bmocap_jax.evaluation import reconstruction
 from bmocap_jax.stages import tokenizer as driver
 
 
@@ -98,13 +102,52 @@ def run_sweep(
         for split in eval_splits:
             result = driver.evaluate(tokenizer, real_root, split)
             fileio.write_json(mdir / f"eval_{split}.json", result)
-            row[f"mpjpe_mm[{split}]"] = result["mpjpe_mm"]
-            row[f"mpjpe_root_aligned_mm[{split}]"] = result["mpjpe_root_aligned_mm"]
-            row[f"utilization[{split}]"] = result["utilization"]
-            row[f"perplexity[{split}]"] = result["perplexity"]
+            for key in (*reconstruction.ERROR_NAMES, "utilization", "perplexity"):
+                row[f"{key}[{split}]"] = result[key]
+        row.update(codebook_history(mdir))
         rows.append(row)
     write_results(workdir, rows)
     return rows
+
+
+def _codebook_log(workdir: Path) -> list[dict]:
+    from bmocap_jax.infra.logging import read_jsonl
+
+    log_path = workdir / driver.LOG
+    return [r for r in read_jsonl(log_path) if "active_codes" in r] if log_path.is_file() else []
+
+
+def write_codebook_figure(workdir: Path, rows: list[dict]) -> Path | None:
+    """WORKDIR/codebook_use.png: active codes over training, one line per member."""
+    from bmocap_jax.viz.curves import curves_figure
+
+    series = {}
+    for r in rows:
+        log = _codebook_log(workdir / r["member"])
+        if log:
+            series[r["member"]] = ([e["step"] for e in log], [e["active_codes"] for e in log])
+    if not series:
+        return None
+    fig = curves_figure(series, "active codes (EMA count >= reset threshold)",
+                        "Codebook use over training")
+    path = workdir / "codebook_use.png"
+    with fileio.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    return path
+
+
+def codebook_history(workdir: Path) -> dict:
+    """Code use over a training run, from its log.jsonl: the active codes (EMA count at or above
+    the reset threshold) at the end, and the mean and last logged number of dead codes reset."""
+    log = _codebook_log(workdir)
+    if not log:
+        return {}
+    resets = [float(r["dead_codes_reset"]) for r in log]
+    return {
+        "active_codes[train]": float(log[-1]["active_codes"]),
+        "dead_codes_reset_mean[train]": float(np.mean(resets)),
+        "dead_codes_reset_last[train]": resets[-1],
+    }
 
 
 def write_results(workdir: Path, rows: list[dict]) -> None:
@@ -122,3 +165,4 @@ def write_results(workdir: Path, rows: list[dict]) -> None:
     writer.writerows(rows)
     fileio.write_text(workdir / "results.csv", buf.getvalue())
     fileio.write_json(workdir / "results.json", rows)
+    write_codebook_figure(workdir, rows)

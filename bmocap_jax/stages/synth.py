@@ -19,13 +19,16 @@ from bmocap_jax.configs import base as config_base
 from bmocap_jax.data import humanml3d as layout
 from bmocap_jax.data import pipelines as data_pipelines
 from bmocap_jax.errors import ConfigError, DataError
+from bmocap_jax.evaluation import physics
 from bmocap_jax.features.normalization import group_averaged_stats
 from bmocap_jax.infra.logging import library_versions
+from bmocap_jax.synthesis import coverage as coverage_lib
 from bmocap_jax.synthesis import pipeline
 from bmocap_jax.synthesis.evolution import EvolutionParams
 
 SHARDS_DIR = "shards"
 PROVENANCE_DIR = "provenance"
+PHYSICS_CLIPS = 2000  # clips of each set (evenly sampled) in the physics comparison
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +106,7 @@ def shard_damage(out: Path, shard: int, sources: list[str]) -> str | None:
     return None
 
 
-def _recover_fn(trajectory: Path | None):
+def _recover_fn(trajectory: Path | None, height: str = "ground"):
     if trajectory is None:
         return None
     from bmocap_jax.stages.trajectory import load_trajectory_model
@@ -111,8 +114,48 @@ def _recover_fn(trajectory: Path | None):
 
     model = load_trajectory_model(trajectory)
     # The heading of a pelvis-centred motion comes from its body (hips and shoulders), so the
-    # encoded yaw rate is already exact; the model supplies the planar velocity.
-    return lambda feats: recover_trajectory(model, feats, replace=("root_linear_velocity",))
+    # encoded yaw rate is already exact; the model supplies the planar velocity (and the height
+    # when synthesis.height is "trajectory").
+    replace = ("root_linear_velocity",) + (("root_height",) if height == "trajectory" else ())
+    return lambda feats: recover_trajectory(model, feats, replace=replace)
+
+
+def group_shards(num_clips: int, shard_clips: int, group_clips: int) -> list[list[int]]:
+    """Clip indices of each shard: ceil(shard_clips / group_clips) whole largefiles groups, so a
+    group never spans two shards and its motions do not depend on shard_clips."""
+    size = -(-shard_clips // group_clips) * group_clips
+    return [list(range(i, min(i + size, num_clips))) for i in range(0, num_clips, size)]
+
+
+def real_bone_histograms(clips, prior) -> np.ndarray:
+    """(21, 121, 61) direction counts over every frame of the source clips (coverage selection
+    favours parents in the bins these fill least)."""
+    frames = np.concatenate([np.asarray(c.joints, np.float32) for c in clips])
+    return coverage_lib.bone_histograms(frames, prior.frame_spec)
+
+
+def _even_sample(items: list, n: int) -> list:
+    return items[:: max(1, -(-len(items) // n))]
+
+
+def physics_comparison(real_clips, synthetic_clips) -> dict:
+    """Foot skating, penetration and floating of synthetic vs real joint clips (lists of
+    (T, 22, 3)), each set evenly sampled to at most PHYSICS_CLIPS clips: {"real": {...},
+    "synthetic": {...}, "table": {measure: {real, synthetic, ratio}}, "markdown": str}."""
+    real = physics.clip_set_metrics(_even_sample(list(real_clips), PHYSICS_CLIPS))
+    syn = physics.clip_set_metrics(_even_sample(list(synthetic_clips), PHYSICS_CLIPS))
+    table = physics.compare_sets(real, syn)
+    return {"real": real, "synthetic": syn, "table": table,
+            "markdown": physics.format_comparison(table)}
+
+
+def physics_of_folders(real: str | Path, synthetic: str | Path, split: str = "all") -> dict:
+    """`physics_comparison` of two HumanML3D-layout folders' new_joints (`split` of each)."""
+    sets = []
+    for root in (Path(real), Path(synthetic)):
+        ids = _even_sample(layout.read_split(root, split), PHYSICS_CLIPS)
+        sets.append([layout.load_joints(root, i) for i in ids])
+    return physics_comparison(*sets)
 
 
 def synthesize_dataset(
@@ -141,6 +184,9 @@ def synthesize_dataset(
     if not loaded.clips:
         raise DataError(f"{data} [{cfg.split}]: no source clips ({loaded.summary()})")
     clips = loaded.clips
+    coverage = None
+    if cfg.evolution.selection == "coverage":
+        coverage = real_bone_histograms(clips, prior)
     config = {"synth": config_base.to_dict(cfg), "source": str(data), "prior": prior.name,
               "trajectory": None if trajectory is None else str(trajectory)}
     previous = out / "provenance.json"
@@ -154,10 +200,7 @@ def synthesize_dataset(
     message = data_pipelines.skip_message(report, str(previous))
     if message:
         print(f"synth source: {message}", file=sys.stderr)
-    shards = [
-        list(range(i, min(i + cfg.shard_clips, len(clips))))
-        for i in range(0, len(clips), cfg.shard_clips)
-    ]
+    shards = group_shards(len(clips), cfg.shard_clips, cfg.synthesis.group_clips)
     redone = []
     finished = [s for s in range(len(shards)) if shard_manifest(out, s).is_file()]
     for shard in tqdm(finished, desc="verify shards", disable=not progress or not finished):
@@ -167,7 +210,9 @@ def synthesize_dataset(
                   file=sys.stderr)
             shard_manifest(out, shard).unlink()
             redone.append(shard)
-    recover = _recover_fn(None if trajectory is None else Path(trajectory))
+    if cfg.synthesis.height == "trajectory" and trajectory is None:
+        raise ConfigError("synthesis.height=trajectory needs --trajectory (or another height)")
+    recover = _recover_fn(None if trajectory is None else Path(trajectory), cfg.synthesis.height)
     out.mkdir(parents=True, exist_ok=True)
     fileio.write_json(
         previous,
@@ -188,6 +233,7 @@ def synthesize_dataset(
             prior,
             recover,
             clip_indices=np.array(members),
+            coverage=coverage,
         )
         ids = [f"syn_{shard:05d}_{k:04d}" for k in range(result["features"].shape[0])]
         for k, clip_id in enumerate(ids):
@@ -199,7 +245,12 @@ def synthesize_dataset(
             with open(tmp, "wb") as fh:
                 np.savez(
                     fh,
-                    source=np.array([clips[members[g]].id for g in result["group"]]),
+                    group=np.array(
+                        [clips[members[result["group_first_clip"][g]]].id for g in result["group"]]
+                    ),
+                    source=np.array(
+                        [clips[members[c]].id if c >= 0 else "" for c in result["source_clip"]]
+                    ),
                     **{
                         k: result[k]
                         for k in ("start_generation", "end_generation", "start_score", "end_score")
@@ -222,7 +273,8 @@ def synthesize_dataset(
             },
         )
     return finalize(
-        out, len(shards), config, len(clips), sum(c.num_frames for c in clips), report, redone
+        out, len(shards), config, len(clips), sum(c.num_frames for c in clips), report, redone,
+        real_clips=[c.joints for c in clips],
     )
 
 
@@ -234,9 +286,11 @@ def finalize(
     source_frames: int,
     report: dict | None = None,
     redone_shards: list[int] | None = None,
+    real_clips: list | None = None,
 ) -> dict:
     """When every shard is complete: split files, Mean/Std and the provenance summary (with
-    `report`, the source clips skipped; `redone_shards`, those found damaged and redone)."""
+    `report`, the source clips skipped; `redone_shards`, those found damaged and redone;
+    `real_clips`, the source joints, the physics of synthetic vs real under "physics")."""
     manifests = [shard_manifest(out, s) for s in range(num_shards)]
     done = [fileio.read_json(m) for m in manifests if m.is_file()]
     summary = {"shards": num_shards, "complete_shards": len(done), "source_clips": source_clips,
@@ -270,6 +324,9 @@ def finalize(
             "growth_per_generation": (per_gen[1:] / np.maximum(per_gen[:-1], 1)).round(4).tolist(),
         }
     )
+    if real_clips is not None:
+        synthetic = [layout.load_joints(out, i) for i in _even_sample(ids, PHYSICS_CLIPS)]
+        summary["physics"] = physics_comparison(real_clips, synthetic)
     record = {"config": config, "complete": True, "summary": summary}
     if report is not None:
         record["clips"] = {"source": report}

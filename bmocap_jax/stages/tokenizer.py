@@ -13,11 +13,12 @@ import numpy as np
 
 from bmocap_jax import fileio
 from bmocap_jax.configs import base as config_base
-from bmocap_jax.configs.tokenizer import TokenizerConfig, config_from_dict
+from bmocap_jax.configs.tokenizer import DataConfig, TokenizerConfig, config_from_dict
 from bmocap_jax.data import humanml3d as layout
 from bmocap_jax.data import pipelines
 from bmocap_jax.data.sources import FeatureClips
 from bmocap_jax.errors import ConfigError, DataError
+from bmocap_jax.features.humanml3d import LAYOUT
 from bmocap_jax.features.normalization import Normalizer
 from bmocap_jax.infra import checkpointing, loop, sharding
 from bmocap_jax.infra.logging import run_metadata, truncate_jsonl
@@ -35,15 +36,39 @@ class TrainingData:
     synthetic: FeatureClips | None
     normalizer: Normalizer
     report: dict
+    normalization: dict  # where the statistics came from (normalizer_for)
 
 
-def normalizer_for(root: Path, mode: str) -> Normalizer:
-    mean, std = layout.load_mean_std(root)
-    if mode == "dataset":
-        return Normalizer.create(mean, std)
-    if mode == "evaluator":
-        return Normalizer.evaluator_scaled(mean, std)
-    raise ConfigError(f"data.normalization must be 'dataset' or 'evaluator', got {mode!r}")
+def normalizer_for(root: Path, data: DataConfig) -> tuple[Normalizer, dict]:
+    """The statistics a run normalises with, and a record of where they came from (run.json)."""
+    if data.normalization == "evaluator" and data.meta:
+        from bmocap_jax.interop.t2mgpt import normalizer_from_meta
+
+        norm = normalizer_from_meta(Path(data.meta), LAYOUT.dim)
+        record = {"mode": "evaluator", "source": "meta files", "path": str(data.meta)}
+    elif data.normalization == "evaluator":
+        mean, std = layout.load_mean_std(root)
+        norm = Normalizer.evaluator_scaled(mean, std, data.feat_bias)
+        record = {
+            "mode": "evaluator",
+            "source": f"derived: {root}/Mean.npy, Std.npy with the std of the root [0:4] and "
+            f"foot contacts [259:263] divided by {data.feat_bias:g}",
+            "path": str(root),
+            "feat_bias": data.feat_bias,
+        }
+    elif data.normalization == "dataset":
+        if data.meta:
+            raise ConfigError(
+                f"data.meta={data.meta!r} is only read with data.normalization=evaluator "
+                "(T2M-GPT's statistics); this run asks for the dataset's Mean/Std"
+            )
+        norm = Normalizer.create(*layout.load_mean_std(root))
+        record = {"mode": "dataset", "source": f"{root}/Mean.npy, Std.npy", "path": str(root)}
+    else:
+        raise ConfigError(
+            f"data.normalization must be 'dataset' or 'evaluator', got {data.normalization!r}"
+        )
+    return norm, {**record, "fingerprint": norm.fingerprint()}
 
 
 def load_training_data(
@@ -79,9 +104,8 @@ def load_training_data(
             f"{real_root} [{cfg.data.split}]: no clip with at least {window} frames "
             f"({real.summary()})"
         )
-    return TrainingData(
-        real_clips, syn_clips, normalizer_for(real_root, cfg.data.normalization), report
-    )
+    norm, record = normalizer_for(real_root, cfg.data)
+    return TrainingData(real_clips, syn_clips, norm, report, record)
 
 
 def _batch_iterator(data: TrainingData, cfg: TokenizerConfig):
@@ -105,7 +129,7 @@ def _checkpoint_tree(state: TrainState, normalizer: Normalizer) -> dict:
 
 def _abstract_tree(cfg: TokenizerConfig, mesh) -> dict:
     model = steps.build_model(cfg.model, cfg.quantizer)
-    tx = steps.make_optimizer(cfg.optim)
+    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
     shapes = jax.eval_shape(
         lambda: _checkpoint_tree(
             steps.init_state(model, tx, cfg.run.seed, cfg.data.window),
@@ -160,16 +184,18 @@ def _init_from(
 
 
 @lru_cache(maxsize=4)
-def _jitted_step(model_cfg, quantizer_cfg, loss_cfg, optim_cfg, seed: int, n_dev: int):
+def _jitted_step(
+    model_cfg, quantizer_cfg, loss_cfg, optim_cfg, total_steps: int, seed: int, n_dev: int
+):
     """The jitted, sharded train step, cached on the frozen configs it depends on: training the
     same model again in one process (resume, the demo, sweeps) compiles once."""
     step = partial(
         steps.train_step,
         model=steps.build_model(model_cfg, quantizer_cfg),
-        tx=steps.make_optimizer(optim_cfg),
+        tx=steps.make_optimizer(optim_cfg, total_steps),
         loss=loss_cfg,
         seed=seed,
-        schedule=steps.learning_rate_schedule(optim_cfg),
+        schedule=steps.learning_rate_schedule(optim_cfg, total_steps),
     )
     return sharding.jit_train_step(step, sharding.make_mesh(n_dev))
 
@@ -209,7 +235,7 @@ def train(
             f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices"
         )
     model = steps.build_model(cfg.model, cfg.quantizer)
-    tx = steps.make_optimizer(cfg.optim)
+    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
     repl = sharding.replicated(mesh)
 
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
@@ -222,18 +248,24 @@ def train(
         tree, data_state, _ = ckpt.restore(_abstract_tree(cfg, mesh), start)
         state, normalizer = tree["train_state"], tree["normalizer"]  # the run's own statistics
         resumed_from = f"{workdir} step {start}"
+        run_file = workdir / "run.json"
+        previous = fileio.read_json(run_file) if run_file.is_file() else {}
+        normalization = previous.get("normalization", {"source": "the checkpoint's statistics"})
     else:
         state = steps.init_state(model, tx, cfg.run.seed, cfg.data.window)
-        normalizer = data.normalizer
+        normalizer, normalization = data.normalizer, data.normalization
         resumed_from = None
         if init_from is not None:
             # a pretrained tokenizer keeps the statistics its weights were trained with
             state, pretrained_norm = _init_from(Path(init_from), state, cfg)
             if pretrained_norm is not None:
                 normalizer = pretrained_norm
+                normalization = {"mode": cfg.data.normalization, "path": str(init_from),
+                                 "source": "the statistics stored with the --init-from weights"}
             resumed_from = f"init from {init_from}"
         start = 0
     data.normalizer = normalizer
+    normalization = {**normalization, "fingerprint": normalizer.fingerprint()}
     iterator = _batch_iterator(data, cfg)
     if data_state is not None:
         iterator.set_state(data_state)
@@ -247,10 +279,14 @@ def train(
         },
         cfg.run.seed,
     )
-    fileio.write_json(workdir / "run.json", {**run, "clips": data.report})
+    fileio.write_json(
+        workdir / "run.json", {**run, "normalization": normalization, "clips": data.report}
+    )
     truncate_jsonl(workdir / LOG, start)
 
-    step_fn = _jitted_step(cfg.model, cfg.quantizer, cfg.loss, cfg.optim, cfg.run.seed, n_dev)
+    step_fn = _jitted_step(
+        cfg.model, cfg.quantizer, cfg.loss, cfg.optim, cfg.run.steps, cfg.run.seed, n_dev
+    )
     config_dict = config_base.to_dict(cfg)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
     state, last = loop.run_steps(
@@ -290,6 +326,26 @@ def train(
 # Evaluation
 
 
+CROP_MODES = ("whole", "eval")
+
+
+def evaluation_crops(items: list, features: dict, seed: int = 0, repeat: int = 0,
+                     unit: int = 4) -> list[np.ndarray]:
+    """T2M-GPT's evaluation crops: for each protocol item (`data.text_motion.build_eval_items`:
+    40 <= frames < 200) the (m, 263) features that repeat `repeat` of the protocol (seed `seed`)
+    draws for it: m a multiple of `unit` (one unit shorter with probability 1/3), random offset."""
+    from bmocap_jax.data import text_motion as tm
+
+    source = tm.TextMotionEvalSource(
+        items, features, None, None, None, seed=seed, repeat=repeat, unit_length=unit
+    )
+    out = []
+    for i, item in enumerate(items):
+        offset, m = source.crop(i)
+        out.append(features[item.clip_id][item.start + offset : item.start + offset + m])
+    return out
+
+
 def evaluate(
     tokenizer: Tokenizer,
     root: str | Path,
@@ -297,67 +353,86 @@ def evaluate(
     batch_size: int = 16,
     groups: dict[str, str] | None = None,
     clips: list | None = None,
+    crops: str = "whole",
+    seed: int = 0,
 ) -> dict:
-    """Reconstruct whole clips, decode with the 263-dim codec, report MPJPE (mm) and code use.
+    """Reconstruct clips, decode with the 263-dim codec, report the errors of
+    `evaluation.reconstruction` (mm) and code use.
 
-    MPJPE is the mean over every valid frame and joint (frames of all clips pooled, as the
-    paper's per-sequence definition extended to a set), positions from the ric slice, no
-    alignment (global positions, so root drift integrated over a clip counts);
-    `mpjpe_root_aligned_mm` subtracts each frame's root joint first (the pose alone). Clips are
-    cropped to a multiple of 4 frames and evaluated in padded batches with masks (equal to
-    evaluating each clip alone).
+    crops='whole': every clip of the split whole (cropped to a multiple of 4 frames), like the
+    paper's Motion-X++ numbers; 'eval': T2M-GPT's evaluation crops of the captioned clips
+    (`evaluation_crops`, the protocol's first repeat for `seed`), each reconstructed on its own.
+    Errors pool every valid frame and joint of all clips (root_fde_mm: the mean over clips);
+    `mpjpe_mm` = `mpjpe_global_mm`, the paper's number. Clips are evaluated in padded batches
+    with masks (equal to evaluating each alone).
     """
-    from bmocap_jax.evaluation import metrics
-    from bmocap_jax.features import humanml3d as codec
+    from bmocap_jax.evaluation import metrics, reconstruction
 
+    if crops not in CROP_MODES:
+        raise ConfigError(f"crops must be one of {CROP_MODES}, got {crops!r}")
     data = None
     if clips is None:
-        result = layout.load_split(root, split, min_frames=tokenizer.downsampling)
+        result = layout.load_split(root, split, min_frames=tokenizer.downsampling,
+                                   captions=crops == "eval")
         clips = result.clips
         data = pipelines.report_skipped(result, root, split, "the results' 'data'")
-    if not clips:
-        raise DataError(f"{root} [{split}]: no clip to evaluate")
+    if crops == "eval":
+        from bmocap_jax.data import text_motion as tm
+
+        items = tm.build_eval_items(clips)
+        features = {c.id: c.features for c in clips}
+        feats = evaluation_crops(items, features, seed, unit=tokenizer.downsampling)
+        clip_of = [it.clip_id for it in items]
+    else:
+        feats = [c.features for c in clips]
+        clip_of = [c.id for c in clips]
+    if not feats:
+        raise DataError(f"{root} [{split}]: no clip to evaluate ({crops} crops)")
     groups = layout.read_groups(root) if groups is None else groups
-    feats = [c.features for c in clips]
-    err_sum: dict[str, float] = {}
-    err_count: dict[str, int] = {}
-    root_aligned_sum = 0.0
+    sums: dict[str, dict[str, float]] = {}
+    frames: dict[str, int] = {}
+    fde = []
     all_codes, all_masks = [], []
     for padded, mask, idx in pipelines.iterate_padded(
         feats, batch_size, multiple=tokenizer.downsampling
     ):
         recon, codes = tokenizer.reconstruct_raw(padded, mask)
-        code_mask = mask[:, :: tokenizer.downsampling]
-        pred = codec.decode(recon, mask)
-        true = codec.decode(padded, mask)
+        errors = {k: np.asarray(v) for k, v in
+                  reconstruction.clip_errors(recon, padded, mask).items()}
         for b, i in enumerate(idx):
             if i < 0:
                 continue
             n = int(mask[b].sum())
-            clip_mpjpe = float(metrics.mpjpe(pred[b], true[b], mask[b]))
-            root_aligned_sum += float(metrics.mpjpe(pred[b], true[b], mask[b], align="root")) * n
-            for key in ("all", groups.get(clips[i].id)):
+            fde.append(float(errors["root_fde_mm"][b]))
+            for key in ("all", groups.get(clip_of[i])):
                 if key is None:
                     continue
-                err_sum[key] = err_sum.get(key, 0.0) + clip_mpjpe * n
-                err_count[key] = err_count.get(key, 0) + n
+                row = sums.setdefault(key, {})
+                for name in reconstruction.ERROR_NAMES[:3]:
+                    row[name] = row.get(name, 0.0) + float(errors[name][b]) * n
+                frames[key] = frames.get(key, 0) + n
         valid = idx >= 0
         all_codes.append(codes[valid])
-        all_masks.append(code_mask[valid])
+        all_masks.append(mask[:, :: tokenizer.downsampling][valid])
     codes = np.concatenate([c.reshape(-1) for c in all_codes])
     cmask = np.concatenate([m.reshape(-1) for m in all_masks])
     used = codes[cmask]
-    by_group = {g: err_sum[g] / err_count[g] for g in sorted(err_sum) if g != "all"}
+    pooled = {name: sums["all"][name] / frames["all"] for name in sums["all"]}
+    by_group = {
+        g: sums[g]["mpjpe_global_mm"] / frames[g] for g in sorted(sums) if g != "all"
+    }
     return {
-        "mpjpe_mm": err_sum["all"] / err_count["all"],
+        **pooled,
+        "root_fde_mm": float(np.mean(fde)),
+        "mpjpe_mm": pooled["mpjpe_global_mm"],
         "mpjpe_mm_by_group": by_group,
-        "mpjpe_root_aligned_mm": root_aligned_sum / err_count["all"],
         "utilization": metrics.codebook_utilization(used, tokenizer.num_codes),
         "perplexity": metrics.perplexity(used, tokenizer.num_codes),
-        "clips": len(clips),
-        "frames": err_count["all"],
+        "clips": len(feats),
+        "frames": frames["all"],
         "num_codes": tokenizer.num_codes,
         "split": split,
+        "crops": crops,
         **({"data": data} if data is not None else {}),
     }
 
@@ -517,9 +592,13 @@ def reconstruction_fid(
     split: str = "test",
     seed: int = 0,
     repeats: int = 20,
+    crops: str = "whole",
 ) -> dict:
     """Reconstruction FID (and R-precision of the reconstructions) with a text-motion evaluator,
-    through the same protocol as `bmocap eval motions` (20 repeats, 95% intervals)."""
+    through the same protocol as `bmocap eval motions` (20 repeats, 95% intervals).
+
+    crops='whole': whole clips are reconstructed once and cut like the ground truth; 'eval':
+    every repeat's crop is reconstructed on its own (T2M-GPT's VQ evaluation)."""
     from bmocap_jax.data import text_motion as tm
     from bmocap_jax.evaluation import protocol
     from bmocap_jax.interop.t2m_evaluator import load_evaluator
@@ -533,14 +612,28 @@ def reconstruction_fid(
             "FID needs at least 32"
         )
     features = {c.id: c.features for c in loaded.clips}
-    recon = dict(zip(features, reconstruct_clips(tokenizer, list(features.values()))))
-    results = protocol.evaluate(evaluator, items, features, recon, repeats=repeats, seed=seed)
+    if crops == "eval":
+        unit = protocol.unit_length(evaluator)
+
+        def recon(repeat, _captions):
+            cut = evaluation_crops(items, features, seed, repeat, unit)
+            return {it.name: r for it, r in zip(items, reconstruct_clips(tokenizer, cut))}
+
+        window = "full"
+    elif crops == "whole":
+        recon = dict(zip(features, reconstruct_clips(tokenizer, list(features.values()))))
+        window = "match"
+    else:
+        raise ConfigError(f"crops must be one of {CROP_MODES}, got {crops!r}")
+    results = protocol.evaluate(evaluator, items, features, recon, repeats=repeats, seed=seed,
+                                pred_window=window)
     pred, gt = results["pred"], results["gt"]
     return {
         "fid": pred["fid"]["mean"],
         "fid_ci95": pred["fid"]["ci95"],
         "r_precision_top1": pred["r_precision_top1"]["mean"],
         "r_precision_top1_real": gt["r_precision_top1"]["mean"],
+        "crops": crops,
         "evaluation": results,
     }
 

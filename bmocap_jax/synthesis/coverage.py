@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from bmocap_jax.skeleton import bones
@@ -36,6 +37,26 @@ def bone_histograms(joints, spec: bones.FrameSpec, chunk: int = 8192) -> np.ndar
             part = np.concatenate([part, np.broadcast_to(part[:1], (size - n,) + part.shape[1:])])
         total += np.asarray(_histogram_chunk(part, mask, spec), np.int64)
     return total
+
+
+def rarity_table(real_hist) -> np.ndarray:
+    """(21, 121, 61) real direction counts -> (21, 121 * 61) float32 rarity per bin:
+    1 / (1 + c / c_mean), c_mean the bone's mean count over its occupied bins. An empty bin has
+    rarity 1, a bin of average density 0.5, a dense bin near 0 (scale-free in the data size)."""
+    counts = np.asarray(real_hist, np.float64).reshape(len(topo.BONES), -1)
+    occupied = np.maximum((counts > 0).sum(1, keepdims=True), 1)
+    mean = np.maximum(counts.sum(1, keepdims=True) / occupied, 1e-12)
+    return (1.0 / (1.0 + counts / mean)).astype(np.float32)
+
+
+def pose_weight(joints: Array, rarity: Array, spec: bones.FrameSpec, power) -> Array:
+    """(..., 22, 3) poses -> (...,) selection weights (mean rarity of their 21 bone bins) ** power
+    (pure jnp; a bone with a non-finite direction counts as rarity 1)."""
+    flat = bones.direction_bins(bones.coverage_directions(joints, spec))  # (..., 21)
+    bone = jnp.arange(flat.shape[-1])
+    r = jnp.asarray(rarity)[bone, jnp.maximum(flat, 0)]
+    r = jnp.where(flat >= 0, r, 1.0)
+    return jnp.mean(r, axis=-1) ** power
 
 
 def _normalise(h: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.skeleton import bones
 from bmocap_jax.skeleton import rotations as rot
 from bmocap_jax.skeleton import topology as topo
+from bmocap_jax.synthesis import coverage as coverage_lib
 from bmocap_jax.synthesis import prior as prior_lib
 
 Array = jax.Array
@@ -49,6 +50,7 @@ MIN_CAPACITY = 1024
 BLOCK = 64
 GROUP_BATCH = 64  # at most this many groups per step call (largefiles mode)
 MAX_BATCH_SLOTS = 1 << 20  # population slots per step call before the group batch is halved
+SELECTIONS = ("uniform", "coverage")  # parent selection (docs/synthesis.md#coverage-driven-parents)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +75,8 @@ class EvolutionParams:
     pair_chunk: int = (
         1024  # pairs per loop step (rounded up to a multiple of BLOCK): memory/speed only
     )
+    selection: str = "uniform"  # "coverage": favour poses in bins the real data rarely fills
+    coverage_power: float = 1.0  # selection weight = (mean bone rarity) ** power
 
     def __post_init__(self) -> None:
         if self.generations < 0:
@@ -90,6 +94,10 @@ class EvolutionParams:
             raise ConfigError(f"collar_rule must be one of {prior_lib.COLLAR_RULES}")
         if self.head_bone not in prior_lib.HEAD_BONES:
             raise ConfigError(f"head_bone must be one of {prior_lib.HEAD_BONES}")
+        if self.selection not in SELECTIONS:
+            raise ConfigError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
+        if not (math.isfinite(self.coverage_power) and self.coverage_power >= 0):
+            raise ConfigError(f"coverage_power must be >= 0, got {self.coverage_power}")
         if self.pair_chunk < 1 or self.ground_std < 0 or self.mutation_std_deg < 0:
             raise ConfigError("pair_chunk must be >= 1 and the standard deviations >= 0")
 
@@ -105,6 +113,7 @@ class Population:
     parent: Array  # (C,) int32 slot of the base parent, -1 for the initial poses
     generation: Array  # (C,) int32
     count: Array  # () int32
+    weight: Array | None = None  # (C,) float32 selection weights (coverage selection only)
 
 
 @flax.struct.dataclass
@@ -122,13 +131,21 @@ class StepParams:
     ground_mean: Array  # () float32
     ground_std: Array  # () float32
     root_masks: Array  # (12, 13) bool
+    coverage_power: Array  # () float32
+    rarity: Array | None = None  # (21, 121 * 61) float32 (coverage.rarity_table); coverage only
     global_mutation: bool = flax.struct.field(pytree_node=False, default=False)  # static: MG on/off
     collar_rule: str = flax.struct.field(pytree_node=False, default="valid")
     head_bone: str = flax.struct.field(pytree_node=False, default="neck")
+    selection: str = flax.struct.field(pytree_node=False, default="uniform")
 
 
-def step_params(params: EvolutionParams) -> StepParams:
-    """The traced form of EvolutionParams."""
+def step_params(params: EvolutionParams, rarity=None) -> StepParams:
+    """The traced form of EvolutionParams; `rarity` (coverage.rarity_table) is needed by, and
+    only kept for, coverage selection."""
+    if params.selection == "coverage" and rarity is None:
+        raise ConfigError(
+            "selection='coverage' needs the real data's bone histograms (evolve(..., coverage=))"
+        )
     f32 = lambda x: np.float32(x)
     return StepParams(
         mutation_rate=f32(params.mutation_rate),
@@ -140,14 +157,20 @@ def step_params(params: EvolutionParams) -> StepParams:
         ground_mean=f32(params.ground_mean),
         ground_std=f32(params.ground_std),
         root_masks=root_masks(params.spine_swaps_head),
+        coverage_power=f32(params.coverage_power),
+        rarity=None if params.selection == "uniform" else np.asarray(rarity, np.float32),
         global_mutation=bool(params.global_mutation),
         collar_rule=params.collar_rule,
         head_bone=params.head_bone,
+        selection=params.selection,
     )
 
 
 def _traced(params) -> StepParams:
-    return step_params(params) if isinstance(params, EvolutionParams) else params
+    """StepParams for the per-pair functions (which never read the selection settings)."""
+    if isinstance(params, EvolutionParams):
+        return step_params(dataclasses.replace(params, selection="uniform"))
+    return params
 
 
 @dataclasses.dataclass(frozen=True)
@@ -357,6 +380,30 @@ def _select(key: Array, count: Array, capacity: int) -> Array:
     return order
 
 
+def _select_weighted(key: Array, count: Array, weight: Array) -> Array:
+    """A random order of the slots < count in which slot i comes early with odds ~ weight[i]
+    (weighted sampling without replacement: sort by Exp(1) / weight). The keys are computed in
+    blocks of BLOCK slots, so their bits do not depend on the capacity."""
+    capacity = weight.shape[0]
+    slots = jnp.arange(capacity, dtype=jnp.int32)
+    bits = jax.random.bits(key, (capacity,), jnp.uint32)
+
+    def block(args):
+        b, w = args
+        u = ((b >> 8).astype(jnp.float32) + 0.5) * np.float32(2.0**-24)  # uniform in (0, 1)
+        return -jnp.log(u) / jnp.maximum(w, np.float32(1e-30))
+
+    race = jax.lax.map(block, (bits.reshape(-1, BLOCK), weight.reshape(-1, BLOCK))).reshape(-1)
+    sort_key = jnp.where(slots < count, race, jnp.inf)
+    _, order = jax.lax.sort((sort_key, slots), num_keys=1, is_stable=True)
+    return order
+
+
+def _weights(params: StepParams, joints: Array, spec) -> Array:
+    """Selection weights of (..., 22, 3) poses (coverage selection)."""
+    return coverage_lib.pose_weight(joints, params.rarity, spec, params.coverage_power)
+
+
 def _pair_outputs(prior, params: StepParams, pop: Population, order, num_pairs, pair_key, i):
     """Both children of pair i (an int32 scalar), with their keep flags."""
     capacity = pop.score.shape[0]
@@ -381,7 +428,10 @@ def _pair_outputs(prior, params: StepParams, pop: Population, order, num_pairs, 
         )(joints)
     parent_slot = jnp.stack([f, m])
     keep = jnp.logical_and(active, keep_child(score, pop.score[parent_slot], params.threshold))
-    return joints, dirs, lengths, score, parent_slot, keep
+    if params.selection == "uniform":
+        return joints, dirs, lengths, score, parent_slot, keep
+    weight = jax.vmap(lambda j: _weights(params, j, spec))(joints)
+    return joints, dirs, lengths, score, parent_slot, keep, weight
 
 
 def _generation(
@@ -390,7 +440,11 @@ def _generation(
     """One generation for one group -> (new population, (candidates, kept))."""
     capacity = pop.score.shape[0]
     gen_key = jax.random.fold_in(group_key, gen)
-    order = _select(jax.random.fold_in(gen_key, 0), pop.count, capacity)
+    select_key = jax.random.fold_in(gen_key, 0)
+    if params.selection == "uniform":
+        order = _select(select_key, pop.count, capacity)
+    else:
+        order = _select_weighted(select_key, pop.count, pop.weight)
     pair_key = jax.random.fold_in(gen_key, 1)
     num_pairs = pairs_table[pop.count]
     padded = -(-max_pairs // chunk) * chunk
@@ -404,6 +458,8 @@ def _generation(
         jnp.zeros((padded, 2), jnp.int32),
         jnp.zeros((padded, 2), bool),
     )
+    if params.selection != "uniform":
+        buffers += (jnp.zeros((padded, 2), jnp.float32),)
     block_fn = jax.vmap(partial(_pair_outputs, prior, params, pop, order, num_pairs, pair_key))
     num_chunks = (num_pairs + chunk - 1) // chunk
     blocks = chunk // BLOCK
@@ -420,13 +476,9 @@ def _generation(
         )
         return c + 1, bufs
 
-    _, (joints, dirs, lengths, score, parent_slot, keep) = jax.lax.while_loop(
-        lambda s: s[0] < num_chunks, body, (jnp.int32(0), buffers)
-    )
+    _, outs = jax.lax.while_loop(lambda s: s[0] < num_chunks, body, (jnp.int32(0), buffers))
     flat = lambda x: x.reshape((2 * padded,) + x.shape[2:])
-    joints, dirs, lengths, score, parent_slot, keep = map(
-        flat, (joints, dirs, lengths, score, parent_slot, keep)
-    )
+    joints, dirs, lengths, score, parent_slot, keep = map(flat, outs[:6])
     kept = jnp.sum(keep.astype(jnp.int32))
     base = jnp.where(params.merge, pop.count, 0)
     pos = jnp.where(keep, base + jnp.cumsum(keep.astype(jnp.int32)) - 1, capacity)
@@ -441,6 +493,7 @@ def _generation(
         parent=target.parent.at[pos].set(parent_slot, mode="drop"),
         generation=target.generation.at[pos].set(gen_col, mode="drop"),
         count=base + kept,
+        weight=None if len(outs) == 6 else target.weight.at[pos].set(flat(outs[6]), mode="drop"),
     )
     return new, (2 * num_pairs, kept)
 
@@ -486,11 +539,14 @@ def capacity_bucket(bound: int) -> int:
 
 
 @partial(jax.jit, static_argnames=("collar_rule", "head_bone"))
-def _initial_blocks(prior, blocks, collar_rule, head_bone):
+def _initial_blocks(prior, blocks, collar_rule, head_bone, rarity=None, power=None):
     def one(poses):
         dirs, lengths = bones.to_local(poses, prior.frame_spec)
         score = jax.vmap(lambda j: prior_lib.score_single(prior, j, collar_rule, head_bone))(poses)
-        return dirs, lengths, score
+        if rarity is None:
+            return dirs, lengths, score
+        weight = coverage_lib.pose_weight(poses, rarity, prior.frame_spec, power)
+        return dirs, lengths, score, weight
 
     return jax.lax.map(one, blocks)
 
@@ -498,8 +554,10 @@ def _initial_blocks(prior, blocks, collar_rule, head_bone):
 INITIAL_BLOCKS = 16  # initial poses are scored BLOCK * INITIAL_BLOCKS at a time (one compile)
 
 
-def initial_state(prior, poses: np.ndarray, collar_rule: str = "valid", head_bone: str = "neck"):
-    """Local directions, lengths and scores of (N, 22, 3) poses, computed in blocks of BLOCK."""
+def initial_state(prior, poses: np.ndarray, collar_rule: str = "valid", head_bone: str = "neck",
+                  rarity=None, power: float = 1.0):
+    """Local directions, lengths and scores of (N, 22, 3) poses, computed in blocks of BLOCK;
+    with `rarity` (coverage.rarity_table) also their selection weights."""
     n = poses.shape[0]
     step = BLOCK * INITIAL_BLOCKS
     outs = []
@@ -513,14 +571,14 @@ def initial_state(prior, poses: np.ndarray, collar_rule: str = "valid", head_bon
             if m < step
             else part
         )
-        out = _initial_blocks(
-            prior, full.reshape((INITIAL_BLOCKS, BLOCK) + poses.shape[1:]), collar_rule, head_bone
-        )
+        blocks = full.reshape((INITIAL_BLOCKS, BLOCK) + poses.shape[1:])
+        extra = () if rarity is None else (np.asarray(rarity, np.float32), np.float32(power))
+        out = _initial_blocks(prior, blocks, collar_rule, head_bone, *extra)
         outs.append([np.asarray(o).reshape((step,) + o.shape[2:])[:m] for o in out])
     return [np.concatenate(parts)[:n] for parts in zip(*outs)]
 
 
-def _empty_population(capacity: int) -> Population:
+def _empty_population(capacity: int, weighted: bool = False) -> Population:
     return Population(
         joints=np.zeros((capacity, topo.NUM_JOINTS, 3), np.float32),
         directions=np.zeros((capacity, bones.NUM_LIMB_BONES, 3), np.float32),
@@ -529,11 +587,12 @@ def _empty_population(capacity: int) -> Population:
         parent=np.full((capacity,), -1, np.int32),
         generation=np.zeros((capacity,), np.int32),
         count=np.int32(0),
+        weight=np.zeros((capacity,), np.float32) if weighted else None,
     )
 
 
-def _fill(capacity: int, joints, dirs, lengths, score) -> Population:
-    pop = _empty_population(capacity)
+def _fill(capacity: int, joints, dirs, lengths, score, weight=None) -> Population:
+    pop = _empty_population(capacity, weight is not None)
     n = joints.shape[0]
     pop.joints[:n], pop.directions[:n], pop.lengths[:n], pop.score[:n] = (
         joints,
@@ -541,6 +600,8 @@ def _fill(capacity: int, joints, dirs, lengths, score) -> Population:
         lengths,
         score,
     )
+    if weight is not None:
+        pop.weight[:n] = weight
     return pop.replace(count=np.int32(n))
 
 
@@ -572,12 +633,16 @@ def evolve(
     progress: bool = False,
     capacity: int | None = None,
     key_ids=None,
+    coverage=None,
 ) -> EvolutionResult:
     """Evolve (N, 22, 3) HumanML3D poses for params.generations generations.
 
     key_ids: optional int per group (in sorted group-id order) folded into the key instead of
     the group's ordinal, so that a group draws the same numbers whichever other groups share
     the call (the synthesis driver passes each source clip's global index).
+
+    coverage: the real data's (21, 121, 61) bone histograms (coverage.bone_histograms), needed by
+    params.selection == "coverage" (parents are then drawn with odds ~ their rarity there).
 
     key: a typed PRNG key (None: jax.random.key(params.seed)); the evolution stream is derived
     from it. groups: optional (N,) ids (largefiles mode: each group evolves on its own).
@@ -595,7 +660,14 @@ def evolve(
     key = rng.root_key(params.seed) if key is None else key
     base_key = rng.stream_key(key, "evolution")
     ordinals, ids = _group_ordinals(groups, poses.shape[0])
-    dirs, lengths, score = initial_state(prior, poses, params.collar_rule, params.head_bone)
+    rarity = None
+    if params.selection == "coverage":
+        if coverage is None:
+            raise ConfigError("selection='coverage' needs coverage= (the real bone histograms)")
+        rarity = coverage_lib.rarity_table(coverage)
+    initial = initial_state(
+        prior, poses, params.collar_rule, params.head_bone, rarity, params.coverage_power
+    )
     members = [np.flatnonzero(ordinals == g) for g in range(len(ids))]
     buckets: dict[int, list[int]] = {}
     for g, idx in enumerate(members):
@@ -605,7 +677,7 @@ def evolve(
         buckets.setdefault(capacity or capacity_bucket(bound), []).append(
             g
         )  # groups of similar final size
-    traced = step_params(params)
+    traced = step_params(params, rarity)
     finals: dict[int, Population] = {}
     pop_hist = np.zeros((len(ids), params.generations + 1), np.int64)
     cand_hist = np.zeros((len(ids), params.generations), np.int64)
@@ -615,7 +687,7 @@ def evolve(
         batch = group_batch(len(group_list), bucket)
         for start in range(0, len(group_list), batch):
             part = group_list[start : start + batch]
-            data = (poses, dirs, lengths, score, members)
+            data = (poses, initial, members)
             pop = _evolve_groups(prior, params, traced, base_key, part, batch, capacity, data,
                                  (pop_hist, cand_hist, kept_hist), bar, key_ids)
             for i, g in enumerate(part):
@@ -646,12 +718,9 @@ def _grow(pop: Population, capacity: int) -> Population:
         widths = [(0, 0), (0, capacity - x.shape[1])] + [(0, 0)] * (x.ndim - 2)
         return jnp.pad(x, widths)
 
-    return pop.replace(
-        **{
-            f: pad(getattr(pop, f))
-            for f in ("joints", "directions", "lengths", "score", "parent", "generation")
-        }
-    )
+    fields = ("joints", "directions", "lengths", "score", "parent", "generation")
+    fields += () if pop.weight is None else ("weight",)
+    return pop.replace(**{f: pad(getattr(pop, f)) for f in fields})
 
 
 def _evolve_groups(prior, params, traced, base_key, part, batch, fixed_capacity, data, hists, bar,
@@ -662,15 +731,13 @@ def _evolve_groups(prior, params, traced, base_key, part, batch, fixed_capacity,
     two (>= MIN_CAPACITY) that holds the next generation's worst case, so early generations do
     not pay for the final size. One compile per capacity; results do not depend on it.
     """
-    poses, dirs, lengths, score, members = data
+    poses, initial, members = data
     pop_hist, cand_hist, kept_hist = hists
     counts = np.array([len(members[g]) for g in part] + [0] * (batch - len(part)))
     size = fixed_capacity or capacity_bucket(next_generation_need(counts, params.fraction))
-    pops = [
-        _fill(size, poses[members[g]], dirs[members[g]], lengths[members[g]], score[members[g]])
-        for g in part
-    ]
-    pops += [_empty_population(size)] * (batch - len(part))  # empty groups make no pairs
+    pops = [_fill(size, poses[members[g]], *(x[members[g]] for x in initial)) for g in part]
+    weighted = len(initial) == 4
+    pops += [_empty_population(size, weighted)] * (batch - len(part))  # empty groups: no pairs
     pop = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *pops)
     ids_for_keys = list(part) if key_ids is None else [int(key_ids[g]) for g in part]
     ordinals = ids_for_keys + [0x7FFFFFFF] * (batch - len(part))

@@ -95,6 +95,33 @@ def interpolate_pairs(
     return _interpolate_batch(start, end, num_frames, hierarchical)[:p]
 
 
+@jax.jit
+def ground_each_frame(motions: Array) -> Array:
+    """(..., T, 22, 3) -> the same motions shifted along y, frame by frame, so that each frame's
+    lowest joint is at y = 0 (the floor of the evolved poses and of the encoded clips)."""
+    lowest = jnp.min(motions[..., 1], axis=-1)  # (..., T)
+    return motions.at[..., 1].add(-lowest[..., None])
+
+
+def limit_stance_slide(motions: Array, max_speed: float, fps: float = topo.FPS) -> Array:
+    """(..., T, 22, 3) -> the same motions translated in x/z, frame by frame, so that the foot
+    joint lowest at frame t (the stance joint, of `topo.FOOT_JOINTS`) moves at most `max_speed`
+    m/s horizontally from t to t + 1. The excess of its step is subtracted from every later
+    frame: a trajectory that would make the stance foot skate is held back by it, one that
+    keeps it planted is left alone."""
+    feet = motions[..., list(topo.FOOT_JOINTS), :]  # (..., T, 4, 3)
+    stance = jnp.argmin(feet[..., :-1, :, 1], axis=-1)  # (..., T-1)
+    step = feet[..., 1:, :, :] - feet[..., :-1, :, :]
+    slide = jnp.take_along_axis(step, stance[..., None, None], axis=-2)[..., 0, :]
+    slide = slide * jnp.array([1.0, 0.0, 1.0], motions.dtype)  # (..., T-1, 3), horizontal
+    length = jnp.linalg.norm(slide, axis=-1, keepdims=True)
+    limit = max_speed / fps
+    excess = slide * (jnp.maximum(length - limit, 0.0) / jnp.maximum(length, 1e-12))
+    shift = jnp.cumsum(excess, axis=-2)
+    shift = jnp.concatenate([jnp.zeros_like(shift[..., :1, :]), shift], axis=-2)  # (..., T, 3)
+    return motions - shift[..., None, :]
+
+
 def interpolate_poses(poses, groups=None, num_frames: int = NUM_FRAMES, hierarchical: bool = False):
     """(N, 22, 3) poses (optionally grouped) -> ((P, num_frames, 22, 3) motions, (P, 2) pairs)."""
     poses = np.asarray(poses, np.float32)

@@ -13,6 +13,7 @@ import jax
 import numpy as np
 
 from bmocap_jax import rng
+from bmocap_jax.errors import ConfigError
 from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.synthesis import interpolation
 from bmocap_jax.synthesis.evolution import EvolutionParams, EvolutionResult, evolve
@@ -20,6 +21,8 @@ from bmocap_jax.synthesis.evolution import EvolutionParams, EvolutionResult, evo
 RecoverFn = Callable[
     [np.ndarray], np.ndarray
 ]  # (B, T, 263) features -> same with the root replaced
+HEIGHTS = ("ground", "trajectory", "fixed")  # how each frame's root height is set
+MOTION_BLOCK = 64  # motions are computed in fixed blocks of this many (same bits in any shard)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +34,21 @@ class SynthesisParams:
     max_source_poses: int = 400
     hierarchical: bool = False  # interpolation frame parents (False: the released data's)
     mode: str = "reference"  # codec mode of the written features
+    # "ground": every frame shifted so its lowest joint is on the floor; "trajectory": the
+    # trajectory model's height, applied to every joint; "fixed": the first pose's (ablation)
+    height: str = "ground"
+    group_clips: int = 16  # largefiles group: this many consecutive source clips evolve together
+    # with a trajectory model: the stance foot's horizontal speed is held to at most this (m/s;
+    # physics.SPEED_THRESHOLD counts 0.5 as skating); 0 leaves the model's trajectory as it is
+    max_stance_speed: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.height not in HEIGHTS:
+            raise ConfigError(f"height must be one of {HEIGHTS}, got {self.height!r}")
+        if self.group_clips < 1:
+            raise ConfigError(f"group_clips must be at least 1, got {self.group_clips}")
+        if not self.max_stance_speed >= 0:
+            raise ConfigError(f"max_stance_speed must be >= 0, got {self.max_stance_speed}")
 
 
 def motions_wanted(rows: int, params: SynthesisParams) -> int:
@@ -52,6 +70,12 @@ class PairedPoses:
     group: np.ndarray  # (P,) group ordinal
     start_row: np.ndarray  # (P,) row of the start pose in the evolution result
     end_row: np.ndarray  # (P,)
+
+
+def clip_groups(clip_indices, group_clips: int) -> np.ndarray:
+    """Largefiles group of each source clip from its global index: clips g * group_clips ..
+    (g + 1) * group_clips - 1 of the split form group g (independent of sharding)."""
+    return np.asarray(clip_indices, np.int64) // group_clips
 
 
 def pair_population(
@@ -94,6 +118,11 @@ def _pad_batch(x: np.ndarray) -> np.ndarray:
 
 
 @jax.jit
+def _limit_slide(motions, max_speed):
+    return interpolation.limit_stance_slide(motions, max_speed)
+
+
+@jax.jit
 def _restore_batch(joints, features):
     return jax.vmap(codec.restore_dropped_frame)(joints, features)
 
@@ -108,20 +137,61 @@ def encode_motions(motions: np.ndarray, mode: str) -> np.ndarray:
 
 
 def features_with_trajectory(
-    features: np.ndarray, recover: RecoverFn | None, mode: str
+    features: np.ndarray, recover: RecoverFn | None, mode: str, height: str = "ground",
+    max_stance_speed: float = 0.0,
 ) -> np.ndarray:
-    """Replace root features by the model's (`recover` decides which; the height is always kept),
-    then re-encode the decoded
-    motion so every feature group agrees with the new trajectory. Without a model the root
+    """Replace root features by the model's (`recover` decides which), then re-encode the decoded
+    motion so every feature group agrees with the new trajectory. The height is the encoded one
+    unless `height == "trajectory"`: then every joint (ric included) moves with the predicted
+    root height. `max_stance_speed` > 0 holds the stance foot back where the model's planar
+    velocity would make it skate (`interpolation.limit_stance_slide`). Without a model the root
     stays still (the ablation)."""
     if recover is None:
         return features
     p = features.shape[0]
+    padded = _pad_batch(features)
     recovered = _pad_batch(recover(features))
-    recovered[..., codec.LAYOUT.root_height] = _pad_batch(features)[..., codec.LAYOUT.root_height]
-    joints = codec.decode(recovered)  # (P, T-1, 22, 3)
-    full = np.asarray(_restore_batch(joints, recovered))[:p]  # (P, T, 22, 3)
-    return encode_motions(full, mode)
+    h = codec.LAYOUT.root_height
+    lift = recovered[..., h] - padded[..., h]  # (P, T-1, 1) predicted minus encoded height
+    recovered[..., h] = padded[..., h]
+    joints = np.array(codec.decode(recovered))  # (P, T-1, 22, 3); the body stays on its pelvis
+    if height == "trajectory":
+        joints[..., 1] += lift
+    full = _restore_batch(joints, recovered)  # (P, T, 22, 3)
+    if max_stance_speed > 0:
+        full = _limit_slide(full, max_stance_speed)
+    return encode_motions(np.asarray(full)[:p], mode)
+
+
+def motion_block(start, end, params: SynthesisParams, recover: RecoverFn | None):
+    """At most MOTION_BLOCK pose pairs -> (features (P, T-1, 263), new_joints (P, T-1, 22, 3)).
+    Every call computes a full block (padded), so a motion's bits never depend on its shard."""
+    p = start.shape[0]
+    pad = lambda x: np.concatenate([x, np.repeat(x[:1], MOTION_BLOCK - p, axis=0)])
+    start, end = pad(np.asarray(start)), pad(np.asarray(end))
+    motions = interpolation.interpolate_pairs(start, end, params.frames, params.hierarchical)
+    if params.height == "ground":
+        motions = interpolation.ground_each_frame(motions)
+    features = encode_motions(np.asarray(motions), params.mode)
+    features = features_with_trajectory(
+        features, recover, params.mode, params.height, params.max_stance_speed
+    )
+    new_joints = np.asarray(codec.decode(features))
+    return features[:p], new_joints[:p]
+
+
+def source_lineage(result: EvolutionResult, initial_clip: np.ndarray) -> np.ndarray:
+    """(M,) source clip of every pose of `result`: for an initial pose `initial_clip` (one per
+    initial pose, in result order), for a child its base parent's (whose torso it carries);
+    -1 where the parent is unknown (Mer off)."""
+    clip = np.full(len(result.poses), -1, np.int64)
+    gen = result.generation
+    clip[gen == 0] = initial_clip[: int((gen == 0).sum())]
+    for g in range(1, int(gen.max(initial=0)) + 1):
+        rows = np.flatnonzero(gen == g)
+        parent = result.parent_index[rows]
+        clip[rows] = np.where(parent >= 0, clip[np.maximum(parent, 0)], -1)
+    return clip
 
 
 def synthesize(
@@ -132,39 +202,58 @@ def synthesize(
     prior,
     recover: RecoverFn | None,
     clip_indices: np.ndarray | None = None,
+    coverage: np.ndarray | None = None,
 ) -> dict:
-    """Synthetic motions from a list of source clips (each its own largefiles group).
+    """Synthetic motions from a list of source clips, evolved in largefiles groups of
+    `params.group_clips` clips by global index (`clip_groups`).
 
-    `clip_indices` (global index of each clip in the dataset) seed each clip's evolution and
-    pose subset, so a clip gives the same motions whichever shard it is processed in.
+    `clip_indices` (ascending global index of each clip in the dataset; default 0..n-1) define
+    the groups and seed each group's evolution and pose subset (by its first clip's index), so a
+    group gives the same motions whichever shard it is processed in, as long as the shard holds
+    the whole group. `coverage`: the real (21, 121, 61) bone histograms, for coverage selection.
 
     Returns features (P, 64, 263), new_joints (P, 64, 22, 3) and provenance arrays (group,
-    start/end pose generation and base-parent rows) plus the evolution statistics.
+    source clip of each start pose's torso, start/end pose generation and score) plus the
+    evolution statistics.
     """
+    if params.height == "trajectory" and recover is None:
+        raise ConfigError("height='trajectory' needs a trajectory model (or another height)")
+    ids = np.arange(len(clip_joints)) if clip_indices is None else np.asarray(clip_indices)
+    if np.any(np.diff(ids) <= 0):
+        raise ConfigError("clip_indices must be strictly increasing")
     frames = [source_frames(j.shape[0], params) for j in clip_joints]
     poses = np.concatenate([j[f] for j, f in zip(clip_joints, frames)]).astype(np.float32)
-    groups = np.concatenate([np.full(len(f), g) for g, f in enumerate(frames)])
-    ids = np.arange(len(clip_joints)) if clip_indices is None else np.asarray(clip_indices)
-    result = evolve(key, poses, evolution, prior, groups=groups, key_ids=ids)
-    wanted = np.array([motions_wanted(j.shape[0] - 1, params) for j in clip_joints])
-    paired = pair_population(result, wanted, rng.stream_key(key, "data"), ids)
-    motions = np.asarray(
-        interpolation.interpolate_pairs(
-            paired.start, paired.end, params.frames, params.hierarchical
-        )
-    )
-    features = features_with_trajectory(encode_motions(motions, params.mode), recover, params.mode)
-    new_joints = np.asarray(codec.decode(_pad_batch(features)))[: features.shape[0]]
+    clip_group = clip_groups(ids, params.group_clips)
+    pose_clip = np.concatenate([np.full(len(f), c) for c, f in enumerate(frames)])
+    group_ids, first = np.unique(clip_group, return_index=True)
+    key_ids = ids[first]  # a group is seeded by its first clip's global index
+    result = evolve(key, poses, evolution, prior, groups=clip_group[pose_clip], key_ids=key_ids,
+                    coverage=coverage)
+    clip_wanted = np.array([motions_wanted(j.shape[0] - 1, params) for j in clip_joints])
+    wanted = np.bincount(np.searchsorted(group_ids, clip_group), clip_wanted, len(group_ids))
+    paired = pair_population(result, wanted.astype(np.int64), rng.stream_key(key, "data"), key_ids)
+    lineage = source_lineage(result, pose_clip)
+    parts = [
+        motion_block(paired.start[i : i + MOTION_BLOCK], paired.end[i : i + MOTION_BLOCK],
+                     params, recover)
+        for i in range(0, len(paired.group), MOTION_BLOCK)
+    ]
+    features = np.concatenate([f for f, _ in parts]) if parts else np.zeros(
+        (0, params.frames - 1, codec.FEATURE_DIM), np.float32)
+    new_joints = np.concatenate([j for _, j in parts]) if parts else np.zeros(
+        (0, params.frames - 1, 22, 3), np.float32)
     return {
         "features": features,
         "new_joints": new_joints,
         "group": paired.group,
+        "source_clip": lineage[paired.start_row],
         "start_generation": result.generation[paired.start_row],
         "end_generation": result.generation[paired.end_row],
         "start_score": result.score[paired.start_row],
         "end_score": result.score[paired.end_row],
         "source_poses": np.array([len(f) for f in frames]),
-        "population": np.bincount(result.group, minlength=len(clip_joints)),
+        "group_first_clip": first,
+        "population": np.bincount(result.group, minlength=len(group_ids)),
         "wanted": wanted,
         "stats": result.stats,
     }

@@ -40,6 +40,49 @@ def weighted_mean(values: Array, weights: Array) -> Array:
     return jnp.sum(values * weights) / jnp.maximum(jnp.sum(weights), 1e-12)
 
 
+WEIGHTINGS = ("reconstruction", "all", "latents", "balanced")
+
+
+def _mean_one(w: Array) -> Array:
+    return w * (w.shape[0] / jnp.maximum(jnp.sum(w), 1e-12))
+
+
+def balanced_weights(source: Array) -> Array:
+    """(B,) weights that give each source present in the batch the same total share, with mean
+    1: a window of source s weighs B / (S * n_s), S = sources present, n_s = windows of s."""
+    is_syn = (source == 1).astype(jnp.float32)
+    n_syn = jnp.sum(is_syn)
+    n_real = source.shape[0] - n_syn
+    present = (n_syn > 0).astype(jnp.float32) + (n_real > 0).astype(jnp.float32)
+    share = source.shape[0] / jnp.maximum(present, 1.0)
+    return jnp.where(is_syn > 0, share / jnp.maximum(n_syn, 1.0), share / jnp.maximum(n_real, 1.0))
+
+
+def source_weights(
+    source: Array, weighting: str, real_weight: float, synthetic_weight: float
+) -> tuple[Array, Array | None]:
+    """Per-window weights of the reconstruction terms (B,) and of the quantizer's latents (B,)
+    or None (every latent counts once), from the windows' source (0 real, 1 synthetic).
+
+    'reconstruction': real/synthetic_weight scale the reconstruction terms only;
+    'all': they also scale the commitment loss and the EMA statistics;
+    'latents': they scale the commitment and EMA only (the reconstruction weighs every window
+    the same); 'balanced': each source present gets half of every term, whatever the ratio.
+    Latent weights are rescaled to mean 1, so EMA counts keep their meaning (hits per step)."""
+    per_source = jnp.where(source == 1, synthetic_weight, real_weight).astype(jnp.float32)
+    ones = jnp.ones_like(per_source)
+    if weighting == "reconstruction":
+        return per_source, None
+    if weighting == "all":
+        return per_source, _mean_one(per_source)
+    if weighting == "latents":
+        return ones, _mean_one(per_source)
+    if weighting == "balanced":
+        w = balanced_weights(source)
+        return w, w
+    raise ValueError(f"loss.weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+
+
 def vq_loss(
     recon: Array,
     target: Array,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 
 from bmocap_jax.tokenizer.encdec import Decoder, Encoder, downsample_mask
 from bmocap_jax.tokenizer.quantizer import EMAQuantizer
@@ -52,12 +53,25 @@ class VQVAE(nn.Module):
         )
 
     def __call__(
-        self, x: Array, mask: Array | None = None, train: bool = False, step: Array | None = None
+        self,
+        x: Array,
+        mask: Array | None = None,
+        train: bool = False,
+        step: Array | None = None,
+        window_weights: Array | None = None,
     ):
-        """x (B, T, D) normalised features, T a multiple of the downsampling -> (recon, aux)."""
+        """x (B, T, D) normalised features, T a multiple of the downsampling -> (recon, aux).
+        `window_weights` (B,) weigh each window's latents in the quantizer's commitment loss and
+        EMA statistics (tokenizer.losses.source_weights)."""
         z = self.encoder(x, mask)
         code_mask = downsample_mask(mask, self.downsampling)
-        q, aux = self.quantizer(z, code_mask, train=train, step=step)
+        latent_weights = (
+            None
+            if window_weights is None
+            else jnp.broadcast_to(window_weights[:, None], z.shape[:2])
+        )
+        q, aux = self.quantizer(z, code_mask, train=train, step=step,
+                                latent_weights=latent_weights)
         return self.decoder(q, code_mask), aux
 
     def encode(self, x: Array, mask: Array | None = None) -> Array:

@@ -94,15 +94,25 @@ class EMAQuantizer(nn.Module):
         return idx.reshape(z.shape[:-1])
 
     def __call__(
-        self, z: Array, mask: Array | None = None, train: bool = False, step: Array | None = None
+        self,
+        z: Array,
+        mask: Array | None = None,
+        train: bool = False,
+        step: Array | None = None,
+        latent_weights: Array | None = None,
     ):
-        """z (B, T', D) -> (quantised with straight-through (B, T', D), aux dict)."""
+        """z (B, T', D) -> (quantised with straight-through (B, T', D), aux dict).
+
+        `latent_weights` (B, T') scale each latent's share of the commitment loss and of the EMA
+        statistics (and a weight of 0 keeps a latent out of the reset candidates); the code-use
+        metrics always count every valid latent once."""
         flat = z.reshape(-1, z.shape[-1]).astype(jnp.float32)
-        weights = (
+        valid = (
             jnp.ones((flat.shape[0],), flat.dtype)
             if mask is None
             else mask.reshape(-1).astype(flat.dtype)
         )
+        weights = valid if latent_weights is None else valid * latent_weights.reshape(-1)
         if train:
             self._maybe_initialize(flat, weights)
         codewords = self.codewords.value
@@ -110,14 +120,17 @@ class EMAQuantizer(nn.Module):
         q = jnp.take(codewords, idx, axis=0)
         denom = jnp.maximum(jnp.sum(weights), 1.0) * flat.shape[-1]
         commit = jnp.sum(weights[:, None] * (flat - jax.lax.stop_gradient(q)) ** 2) / denom
-        counts = code_histogram(idx, weights, self.num_codes)
+        used = code_histogram(idx, valid, self.num_codes)
         aux = {
             "codes": idx.reshape(z.shape[:-1]),
             "commit_loss": commit,
-            "perplexity": perplexity_from_counts(counts),
-            "batch_codes_used": jnp.sum(counts > 0),
+            "perplexity": perplexity_from_counts(used),
+            "batch_codes_used": jnp.sum(used > 0),
         }
         if train:
+            counts = (
+                used if latent_weights is None else code_histogram(idx, weights, self.num_codes)
+            )
             aux.update(self._ema_update(jax.lax.stop_gradient(flat), weights, idx, counts, step))
         out = flat + jax.lax.stop_gradient(q - flat)
         return out.reshape(z.shape).astype(z.dtype), aux

@@ -15,8 +15,9 @@ import optax
 
 from bmocap_jax import rng
 from bmocap_jax.configs.tokenizer import LossConfig, ModelConfig, OptimConfig, QuantizerConfig
+from bmocap_jax.infra import schedules
 from bmocap_jax.infra.state import TrainState
-from bmocap_jax.tokenizer.losses import vq_loss
+from bmocap_jax.tokenizer.losses import source_weights, vq_loss
 from bmocap_jax.tokenizer.model import VQVAE
 
 Array = jax.Array
@@ -26,23 +27,18 @@ def build_model(model: ModelConfig, quantizer: QuantizerConfig) -> VQVAE:
     return VQVAE(**dataclasses.asdict(model), **dataclasses.asdict(quantizer))
 
 
-def learning_rate_schedule(cfg: OptimConfig):
-    """Linear warm-up to lr over `warmup_steps`, then x gamma at each milestone (MultiStepLR)."""
-    milestones = jnp.asarray(cfg.milestones or (2**31 - 1,), jnp.int32)
-
-    def schedule(step):
-        step = jnp.asarray(step, jnp.int32)
-        warm = jnp.minimum((step + 1).astype(jnp.float32) / max(cfg.warmup_steps, 1), 1.0)
-        decays = jnp.sum(step >= milestones)
-        return cfg.lr * warm * (cfg.gamma ** decays.astype(jnp.float32))
-
-    return schedule
+def learning_rate_schedule(cfg: OptimConfig, total_steps: int):
+    """Linear warm-up to lr over `warmup_steps`, then x gamma at each milestone (MultiStepLR);
+    milestones are cfg.milestones plus cfg.milestone_fractions of `total_steps`."""
+    milestones = schedules.resolve_milestones(cfg.milestones, cfg.milestone_fractions, total_steps)
+    return schedules.warmup_multistep(cfg.lr, cfg.warmup_steps, milestones, cfg.gamma)
 
 
-def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
+def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransformation:
     """AdamW (torch defaults eps 1e-8) on the params only; the codebook is never optimised."""
     return optax.adamw(
-        learning_rate_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=1e-8, weight_decay=cfg.weight_decay
+        learning_rate_schedule(cfg, total_steps), b1=cfg.b1, b2=cfg.b2, eps=1e-8,
+        weight_decay=cfg.weight_decay,
     )
 
 
@@ -55,8 +51,6 @@ def init_state(
     return TrainState.create(variables["params"], tx, {"codebook": variables["codebook"]})
 
 
-def window_weights(source: Array, loss: LossConfig) -> Array:
-    return jnp.where(source == 1, loss.synthetic_weight, loss.real_weight).astype(jnp.float32)
 
 
 def train_step(
@@ -72,13 +66,15 @@ def train_step(
     """One optimisation step on batch {'features': (B, T, D) normalised, 'source': (B,)}."""
     x = batch["features"]
     source = batch["source"]
-    weights = window_weights(source, loss)
+    weights, latent_weights = source_weights(
+        source, loss.weighting, loss.real_weight, loss.synthetic_weight
+    )
     key = jax.random.fold_in(rng.stream_key(seed, "quantizer"), state.step)
 
     def loss_fn(params):
         (recon, aux), updates = model.apply(
             {"params": params, **state.collections}, x, train=True, step=state.step,
-            rngs={"quantizer": key}, mutable=["codebook"],
+            window_weights=latent_weights, rngs={"quantizer": key}, mutable=["codebook"],
         )
         total, parts = vq_loss(recon, x, aux["commit_loss"], alpha=loss.alpha, beta=loss.beta,
                                kind=loss.reconstruction, window_weights=weights)

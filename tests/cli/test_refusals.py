@@ -205,7 +205,8 @@ class _Stats:
     total_population = np.array([6, 6])
 
 
-def _fake_synthesize(key, clip_joints, params, evolution, prior, recover, clip_indices):
+def _fake_synthesize(key, clip_joints, params, evolution, prior, recover, clip_indices,
+                     coverage=None):
     """Two motions per clip, their values set by the clip's index (as the real pipeline's
     depend only on the clip): a stand-in for `pipeline.synthesize` that compiles nothing."""
     clips = len(clip_joints)
@@ -216,6 +217,8 @@ def _fake_synthesize(key, clip_joints, params, evolution, prior, recover, clip_i
         "features": features,
         "new_joints": features[..., :66].reshape(-1, 64, 22, 3),
         "group": np.repeat(np.arange(clips), 2),
+        "group_first_clip": np.arange(clips),
+        "source_clip": np.repeat(np.arange(clips), 2),
         "start_generation": zeros.astype(np.int32),
         "end_generation": zeros.astype(np.int32),
         "start_score": zeros,
@@ -234,7 +237,7 @@ def test_synth_reports_skipped_clips_and_redoes_damaged_shards(
 
     monkeypatch.setattr(pipeline, "synthesize", _fake_synthesize)
     out = tmp_path / "syn"
-    assert main(_synth(dataset, out, "--shard-clips", "2")) == 0
+    assert main(_synth(dataset, out, "--shard-clips", "2", "--group-clips", "1")) == 0
     captured = capsys.readouterr()
     assert "skipped 2 of 5 listed clips" in captured.err and f"1 missing ({GONE})" in captured.err
     assert "skipped 2 of 5 listed source clips" in captured.out
@@ -250,7 +253,7 @@ def test_synth_reports_skipped_clips_and_redoes_damaged_shards(
     truncated = out / layout.FEATURES_DIR / "syn_00001_0000.npy"
     deleted.unlink()
     truncated.write_bytes(before[truncated][:100])
-    assert main(_synth(dataset, out, "--shard-clips", "2")) == 0
+    assert main(_synth(dataset, out, "--shard-clips", "2", "--group-clips", "1")) == 0
     captured = capsys.readouterr()
     assert "shard 00000 is damaged (new_joints/syn_00000_0001.npy is missing)" in captured.err
     assert "shard 00001 is damaged (new_joint_vecs/syn_00001_0000.npy has 100 bytes" in (
@@ -262,12 +265,12 @@ def test_synth_reports_skipped_clips_and_redoes_damaged_shards(
     # same size, other bytes: the recorded hash catches it
     damaged = out / layout.FEATURES_DIR / "syn_00000_0000.npy"
     damaged.write_bytes(bytes(len(before[damaged])))
-    assert main(_synth(dataset, out, "--shard-clips", "2")) == 0
+    assert main(_synth(dataset, out, "--shard-clips", "2", "--group-clips", "1")) == 0
     assert "differs from its recorded sha256" in capsys.readouterr().err
     assert damaged.read_bytes() == before[damaged]
 
     # nothing damaged: nothing redone
-    assert main(_synth(dataset, out, "--shard-clips", "2")) == 0
+    assert main(_synth(dataset, out, "--shard-clips", "2", "--group-clips", "1")) == 0
     assert "redid" not in capsys.readouterr().out
 
 
@@ -276,11 +279,11 @@ def test_synth_refuses_to_resume_over_a_changed_source(dataset, tmp_path, capsys
 
     monkeypatch.setattr(pipeline, "synthesize", _fake_synthesize)
     out = tmp_path / "syn"
-    assert main(_synth(dataset, out, "--shard-clips", "2")) == 0
+    assert main(_synth(dataset, out, "--shard-clips", "2", "--group-clips", "1")) == 0
     manifest = synth.shard_manifest(out, 0)
     record = json.loads(manifest.read_text())
     record["sources"] = ["c9", "c1"]
     manifest.write_text(json.dumps(record))
     capsys.readouterr()
-    assert main(_synth(dataset, out, "--shard-clips", "2")) == 2
+    assert main(_synth(dataset, out, "--shard-clips", "2", "--group-clips", "1")) == 2
     assert "the source changed since" in capsys.readouterr().err

@@ -166,6 +166,9 @@ def test_choices_match_the_code_that_uses_them():
     assert set(tc.RECONSTRUCTIONS) == set(RECONSTRUCTION)
     assert tuple(jc.BODY_GROUPS) == tuple(BODY_GROUPS)
     assert tuple(sc.FEATURE_MODES) == tuple(MODES)
+    from bmocap_jax.synthesis.pipeline import HEIGHTS
+
+    assert tuple(sc.HEIGHTS) == tuple(HEIGHTS)
 
 
 def test_the_kind_of_a_saved_config():

@@ -79,3 +79,21 @@ def test_floating_with_tolerance_and_batch():
     assert summary["floating"] == pytest.approx(0.075, abs=1e-6)
     # The floating body has no contact; pooled skating counts only the grounded one.
     assert summary["contact_steps"] == 4 * (T - 1)
+
+
+def test_clip_set_metrics_pads_and_masks_clips_of_any_length():
+    sliding = _standing()
+    sliding[:, topo.FOOT_JOINTS[1], 0] += np.arange(T) * 0.04  # 1 of 4 feet skates every step
+    short = _standing(height=-0.01)[:7]  # 1 cm under the floor, 7 frames
+    out = physics.clip_set_metrics([sliding, short])
+    # per-clip means: skating (0.25 + 0) / 2; pooled over 80 + 24 contact steps: 20 / 104
+    assert out["foot_skating"] == pytest.approx(0.125)
+    assert out["foot_skating_pooled"] == pytest.approx(20 / 104)
+    assert out["contact_steps"] == 4 * (T - 1) + 4 * 6
+    assert out["penetration"] == pytest.approx(0.005, abs=1e-6)  # (0 + 0.01) / 2
+    assert out["floating"] == pytest.approx(0.01, abs=1e-6)  # (0.02 + 0) / 2
+    table = physics.compare_sets(out, {**out, "floating": 0.03})
+    assert table["floating"]["ratio"] == pytest.approx(3.0)
+    assert table["foot_skating"]["ratio"] == pytest.approx(1.0)
+    text = physics.format_comparison(table)
+    assert "| floating |" in text and "| no |" in text

@@ -416,7 +416,7 @@ def test_fine_tuning_from_converted_weights_keeps_the_codebook(vq_torch, files, 
         ],
     )
     model = steps.build_model(cfg.model, cfg.quantizer)
-    tx = steps.make_optimizer(cfg.optim)
+    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
     zeros = jax.tree.map(
         jnp.zeros_like, t2mgpt.load_vqvae(tmp_path / "converted").variables["params"]
     )

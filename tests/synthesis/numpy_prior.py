@@ -5,7 +5,8 @@ tables straight from the .mat file, the loop over the 11 model cells written out
 facts document describes `isvalid` (bone = parent minus child, torso frames from the shoulder
 and hip vectors, child frames chained through the previous cell's frame, floor binning, NaN
 plane = invalid, NaN feet valid unless the plane is NaN). It shares no code with
-`bmocap_jax.synthesis.prior`.
+`bmocap_jax.synthesis.prior`. `calibrate_pose` is an independent version of the knee
+calibration on the 17 joints (Rodrigues' formula, the shin frame rebuilt here).
 """
 
 from __future__ import annotations
@@ -69,8 +70,9 @@ def bins_of(local: np.ndarray, jmp: float) -> tuple[float, float]:
     return float(math.floor((theta + 180.0) / jmp)), float(math.floor((phi + 90.0) / jmp))
 
 
-def is_valid(pose: np.ndarray, prior: NumpyPrior) -> np.ndarray:
-    """pose (3, 17) in the prior's joint order -> (16,) bool flags."""
+def is_valid(pose: np.ndarray, prior: NumpyPrior, bins_out: dict | None = None) -> np.ndarray:
+    """pose (3, 17) in the prior's joint order -> (16,) bool flags; `bins_out` (if given) gets
+    each tested bone's 0-based (theta bin, phi bin)."""
     pose = np.asarray(pose, np.float64)
     bones = np.stack([pose[:, p] - pose[:, c] for p, c in EDGES], axis=1)  # (3, 16)
     shoulder = bones[:, 4] - bones[:, 1]
@@ -120,9 +122,39 @@ def is_valid(pose: np.ndarray, prior: NumpyPrior) -> np.ndarray:
         lo1, hi1, lo2, hi2 = prior.bounds[k][int(tp), int(pp)]
         if u1 < lo1 or u1 > hi1 or u2 < lo2 or u2 > hi2:
             flags[c] = False
+    if bins_out is not None:
+        bins_out.update(bins)
     return flags
 
 
 def is_valid_many(poses: np.ndarray, prior: NumpyPrior) -> np.ndarray:
     """(N, 3, 17) -> (N, 16), one pose at a time."""
     return np.stack([is_valid(p, prior) for p in poses])
+
+
+def rotate(axis: np.ndarray, angle: float, v: np.ndarray) -> np.ndarray:
+    """Rodrigues: v rotated by `angle` radians about the unit `axis` (right hand)."""
+    return (v * math.cos(angle) + np.cross(axis, v) * math.sin(angle)
+            + axis * np.dot(axis, v) * (1.0 - math.cos(angle)))
+
+
+def calibrate_pose(pose: np.ndarray, prior: NumpyPrior, offsets) -> np.ndarray:
+    """pose (3, 17) -> the same with each ankle and foot rotated about its knee by the offset
+    (right, left; radians, right hand) about axis 2 of the shin's child frame."""
+    pose = np.array(pose, np.float64)
+    back = pose[:, 0] - pose[:, 1]
+    across = (pose[:, 0] - pose[:, 13]) - (pose[:, 0] - pose[:, 9])  # hip bone 12 - bone 8
+    a1 = unit(across)
+    hip = gram_schmidt(np.stack([a1, unit(back), unit(np.cross(a1, unit(back)))], axis=1))
+    for (h, k, ankle, foot), thigh, offset in zip(((9, 10, 11, 12), (13, 14, 15, 16)),
+                                                  (9, 13), offsets):
+        u = unit(pose[:, h] - pose[:, k])
+        a = hip @ prior.a
+        if np.linalg.norm(u - a) < 1e-4 or np.linalg.norm(u + a) < 1e-4:
+            n = np.cross(u, hip @ prior.di[:, thigh])
+        else:
+            n = np.cross(a, u)
+        n = unit(n)
+        for j in (ankle, foot):
+            pose[:, j] = pose[:, k] + rotate(n, float(offset), pose[:, j] - pose[:, k])
+    return pose

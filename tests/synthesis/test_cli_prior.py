@@ -6,6 +6,7 @@ import numpy as np
 
 from bmocap_jax.cli.main import main
 from bmocap_jax.stages import pose_prior as prior_data
+from bmocap_jax.synthesis import prior as pr
 
 
 def test_check_akhter17_and_humanml22(tmp_path, pose_prior_dir, clip_joints, capsys, monkeypatch):
@@ -17,26 +18,24 @@ def test_check_akhter17_and_humanml22(tmp_path, pose_prior_dir, clip_joints, cap
     flags = np.load(out)
     assert flags.shape == (2, 16) and flags.dtype == bool and flags[0].all() and not flags[1].all()
     monkeypatch.setenv(prior_data.ENV_VAR, str(pose_prior_dir))
-    np.save(tmp_path / "clip.npy", clip_joints["012314"])
-    capsys.readouterr()
-    assert (
-        main(
-            [
-                "prior",
-                "check",
-                str(tmp_path / "clip.npy"),
-                "--skeleton",
-                "humanml22",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
-    flags = np.load(out)
-    assert flags.shape == (170, 13)
-    text = capsys.readouterr().out
-    assert "13: 151" in text and "88.8%" in text
+    loaded = prior_data.load_pose_prior(pose_prior_dir)
+    for clip, mode in (("000000", None), ("000000", "uncalibrated"), ("012314", "no-feet")):
+        np.save(tmp_path / "clip.npy", clip_joints[clip])
+        capsys.readouterr()
+        args = ["prior", "check", str(tmp_path / "clip.npy"), "--skeleton", "humanml22",
+                "--out", str(out)] + (["--check-mode", mode] if mode else [])
+        assert main(args) == 0
+        flags = np.load(out)
+        expected = pr.check_humanml22(pr.with_check_mode(loaded, mode or "calibrated"),
+                                      clip_joints[clip])
+        np.testing.assert_array_equal(flags, np.asarray(expected))
+        text = capsys.readouterr().out
+        assert f"check mode: {mode or 'calibrated'}" in text
+        assert ("knee offsets R/L 12.8/-16.4 deg" in text) == (mode is None)
+        share = (flags.sum(1) == 13).mean()
+        assert share >= 0.8 or mode == "uncalibrated"  # the default passes real poses
+        assert f"13: {int((flags.sum(1) == 13).sum())}\n" in text
+        assert f"13/13 in {100 * share:.1f}% of poses" in text
 
 
 def test_check_rejects_bad_input(tmp_path, pose_prior_dir, capsys, monkeypatch):

@@ -110,3 +110,17 @@ def test_coverage_command(tmp_path, humanml3d_samples, pose_prior_dir, clip_join
     rc = main(["coverage", str(humanml3d_samples), str(tmp_path / "missing.npy"), "--out", str(out),
                "--prior-dir", str(pose_prior_dir)])
     assert rc == 2 and "missing.npy" in capsys.readouterr().err
+
+
+def test_rarity_table_and_pose_weight_closed_forms(real_poses, prior):
+    counts = np.zeros((21, 121, 61))
+    counts[:, 0, :3] = [0, 1, 3]  # occupied mean 2 -> rarity 1, 1 / 1.5, 1 / 2.5
+    table = cov.rarity_table(counts)
+    np.testing.assert_allclose(table[:, :3], np.broadcast_to([1, 1 / 1.5, 0.4], (21, 3)), 1e-6)
+    # A real set of copies of one pose: each bone has one bin, at the mean -> rarity 1/2.
+    poses, _ = real_poses
+    copies = np.broadcast_to(poses[:1], poses.shape)  # the shape binned above: no new compile
+    own = cov.rarity_table(cov.bone_histograms(copies, prior.frame_spec))
+    weight = jax.jit(lambda r: cov.pose_weight(poses[0], r, prior.frame_spec, 3.0))
+    assert float(weight(own)) == pytest.approx(0.5**3, rel=1e-6)
+    assert float(weight(np.ones_like(own))) == 1.0  # no bin seen: rarity 1 for every bone

@@ -16,15 +16,15 @@ NO_MUTATION = ev.EvolutionParams(mutation_rate=0.0)
 
 @pytest.fixture(scope="module", autouse=True)
 def counted_step():
-    """Every evolve call of this module goes through a step that may be traced at most five
+    """Every evolve call of this module goes through a step that may be traced at most six
     times: the paper run grows its buffers through capacities 1024, 2048 and 4096 (the other
     single-group runs reuse those shapes, some with capacity=4096 fixed), the three-group run
-    adds one shape (4 groups per call) and the 64-pair-chunk run another. Eleven generations
-    and many runs, five traces:
+    adds one shape (4 groups per call) and the 64-pair-chunk run another; coverage selection
+    (its own code) adds one. Eleven generations and many runs, six traces:
     generations never retrace, nor do changed seeds, G, thresholds, merge flags or mutation
     settings."""
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(ev, "STEP", ev.build_step(lambda f: chex.assert_max_traces(f, n=5)))
+        mp.setattr(ev, "STEP", ev.build_step(lambda f: chex.assert_max_traces(f, n=6)))
         yield
 
 
@@ -185,28 +185,7 @@ def test_same_seed_same_bits_different_seed_differs(paper_run, real_poses, prior
     )
 
 
-def test_bits_do_not_depend_on_chunk_or_capacity(real_poses, prior, cap):
-    poses, _ = real_poses
-    params = ev.EvolutionParams(generations=2)
-    small = ev.evolve(None, poses[:40], params, prior)  # capacity 1024, one 256-pair chunk
-    large = ev.evolve(
-        None, poses[:40], ev.EvolutionParams(generations=2, pair_chunk=1024), prior, capacity=cap
-    )  # 832
-    assert len(small.poses) > 40
-    np.testing.assert_array_equal(small.poses, large.poses)
-    np.testing.assert_array_equal(small.score, large.score)
-
-
-def test_multi_chunk_run_equals_prefix_of_paper_run(paper_run, real_poses, prior, cap):
-    poses, _ = real_poses
-    # 64-pair chunks (2 loop steps per generation here), fixed capacity, G = 3: with Mer on the
-    # population after 3 generations is a prefix of the paper run's final population.
-    short = ev.evolve(
-        None, poses, ev.EvolutionParams(generations=3, pair_chunk=64), prior, capacity=cap
-    )
-    assert short.stats.candidates.sum(0)[-1] > 2 * 64
-    np.testing.assert_array_equal(short.poses, paper_run.poses[: len(short.poses)])
-    np.testing.assert_array_equal(short.parent_index, paper_run.parent_index[: len(short.poses)])
+# Bits across chunk sizes, capacities and shards: test_determinism.py (optimised compile).
 
 
 def test_groups_evolve_alone(real_poses, prior, cap):
@@ -242,3 +221,36 @@ def test_merge_off_replaces_population(real_poses, prior, cap):
     # Th = 0 keeps every child: 2 * floor(0.2 * 40) = 16, then 2 * floor(0.2 * 16) = 6.
     np.testing.assert_array_equal(r.stats.total_population, [40, 16, 6])
     assert (r.generation == 2).all() and (r.parent_index == -1).all()
+
+
+def test_weighted_selection_odds_and_capacity_independence():
+    weight = np.zeros(64, np.float32)
+    weight[:4] = [1, 2, 3, 4]
+    keys = jax.random.split(jax.random.key(4), 4000)
+    order = np.asarray(jax.vmap(lambda k: ev._select_weighted(k, np.int32(4), weight))(keys))
+    assert (np.sort(order[:, :4], axis=1) == np.arange(4)).all()  # only slots < count, first
+    # Weighted sampling without replacement: P(slot i first) = w_i / sum(w).
+    first = np.bincount(order[:, 0], minlength=4)[:4] / len(keys)
+    np.testing.assert_allclose(first, np.array([1, 2, 3, 4]) / 10, atol=0.025)
+    wide = np.concatenate([weight, np.zeros(64, np.float32)])  # a larger capacity, same draws
+    again = np.asarray(jax.vmap(lambda k: ev._select_weighted(k, np.int32(4), wide))(keys[:50]))
+    np.testing.assert_array_equal(again[:, :4], order[:50, :4])
+
+
+def test_coverage_selection_favours_rare_poses(real_poses, prior):
+    from bmocap_jax.synthesis import coverage as cov
+
+    poses, _ = real_poses
+    hist = cov.bone_histograms(poses, prior.frame_spec)
+    # Th = 0 keeps every child, so every selected parent shows up as a base parent.
+    params = ev.EvolutionParams(generations=1, threshold=0, selection="coverage",
+                                coverage_power=4.0)
+    with pytest.raises(Exception, match="coverage"):
+        ev.evolve(None, poses[:80], params, prior)  # the histograms are required
+    r = ev.evolve(None, poses[:80], params, prior, coverage=hist)
+    w = np.asarray(cov.pose_weight(poses[:80], cov.rarity_table(hist), prior.frame_spec, 4.0))
+    parents = np.unique(r.parent_index[r.generation == 1])
+    assert len(parents) == 32  # 16 fathers and 16 mothers, distinct
+    # Drawn with odds ~ w, without replacement, the parents sit nearer the heaviest 32 (about
+    # 2.2x the mean weight here) than the population mean (where uniform draws land).
+    assert w[parents].mean() > 0.5 * (np.sort(w)[-32:].mean() + w.mean())

@@ -77,3 +77,24 @@ def test_interpolate_poses_by_group(clip_joints):
     assert motions.shape == (5, interp.NUM_FRAMES, 22, 3)
     np.testing.assert_array_equal(pairs, [[0, 3], [1, 4], [2, 0], [5, 7], [6, 8]])
     np.testing.assert_allclose(motions[:, 0], poses[pairs[:, 0]], atol=1e-5)
+
+
+def test_stance_foot_is_held_to_the_speed_limit(clip_joints):
+    """A real pose carried along x at 1 m/s (20 fps: 5 cm a frame) slides every foot joint at
+    1 m/s; limited to 0.1 m/s, every joint then moves 0.5 cm a frame, y untouched; a motion
+    already below the limit is returned as it is."""
+    pose = np.asarray(clip_joints["012314"][0], np.float32)
+    t = np.arange(10, dtype=np.float32)[:, None, None]
+    moving = pose[None] + t * np.array([0.05, 0.0, 0.0], np.float32)
+    held = np.asarray(interp.limit_stance_slide(moving, 0.1))
+    steps = np.diff(held, axis=0)
+    np.testing.assert_allclose(steps[..., 0], 0.005, atol=1e-6)
+    np.testing.assert_allclose(steps[..., 1:], 0.0, atol=1e-6)
+    np.testing.assert_array_equal(held[0], moving[0])
+    slow = pose[None] + t * np.array([0.0, 0.0, 0.004], np.float32)  # 0.08 m/s
+    np.testing.assert_allclose(interp.limit_stance_slide(slow, 0.1), slow, atol=1e-7)
+    # the stance joint is the lowest foot joint: lift the others and only its step counts
+    lifted = moving.copy()
+    lifted[:, [7, 10, 8], 1] += 0.2  # only the right toe (11) stays low
+    lifted[:, 11, 0] = lifted[0, 11, 0]  # ... and planted
+    np.testing.assert_array_equal(interp.limit_stance_slide(lifted, 0.1), lifted)

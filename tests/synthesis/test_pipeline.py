@@ -18,7 +18,9 @@ from bmocap_jax.synthesis import pipeline
 from bmocap_jax.synthesis.evolution import EvolutionParams
 
 SMALL = synth.SynthConfig(
-    synthesis=pipeline.SynthesisParams(multiplier=1.0, min_source_poses=6, max_source_poses=12),
+    synthesis=pipeline.SynthesisParams(
+        multiplier=1.0, min_source_poses=6, max_source_poses=12, group_clips=3
+    ),
     evolution=EvolutionParams(generations=2),
     shard_clips=3,
 )
@@ -79,8 +81,9 @@ def test_recovered_trajectory_is_applied_consistently(source, prior):
         out[..., 2] = 0.05  # metres per frame in the heading frame
         return out
 
+    free = dataclasses.replace(SMALL.synthesis, max_stance_speed=0.0)  # the model as it is
     out = pipeline.synthesize(
-        pipeline_key(), clips, SMALL.synthesis, SMALL.evolution, prior, walk_forward, np.array([0])
+        pipeline_key(), clips, free, SMALL.evolution, prior, walk_forward, np.array([0])
     )
     root = out["new_joints"][:, :, 0]
     step = np.linalg.norm(np.diff(root[:, :, [0, 2]], axis=1), axis=-1)
@@ -90,6 +93,14 @@ def test_recovered_trajectory_is_applied_consistently(source, prior):
         :, :, 0
     ]
     np.testing.assert_allclose(np.linalg.norm(vel[..., [0, 2]], axis=-1), 0.05, atol=2e-3)
+    # by default the stance foot (the lowest foot joint) is held to 0.1 m/s: 5 mm a frame
+    held = pipeline.synthesize(
+        pipeline_key(), clips, SMALL.synthesis, SMALL.evolution, prior, walk_forward, np.array([0])
+    )["new_joints"]
+    feet = held[:, :, list(topo.FOOT_JOINTS)]
+    stance = np.argmin(feet[:, :-1, :, 1], axis=-1)
+    steps = np.take_along_axis(np.diff(feet, axis=1), stance[..., None, None], axis=2)[:, :, 0]
+    assert np.linalg.norm(steps[..., [0, 2]], axis=-1).max() < 0.1 / 20 + 1e-4
 
 
 def test_sharded_run_resumes_to_the_same_bytes(source, prior, tmp_path):
@@ -130,3 +141,30 @@ def test_sharded_run_resumes_to_the_same_bytes(source, prior, tmp_path):
 def test_cli_requires_a_trajectory_choice(source, tmp_path, capsys):
     assert main(["synth", str(source), str(tmp_path / "o")]) == 2
     assert "--trajectory" in capsys.readouterr().err
+
+
+def test_group_shards_hold_whole_groups():
+    assert synth.group_shards(10, 3, 2) == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9]]
+    assert synth.group_shards(5, 4, 1) == [[0, 1, 2, 3], [4]]
+    np.testing.assert_array_equal(pipeline.clip_groups([0, 1, 2, 5, 6], 3), [0, 0, 0, 1, 2])
+
+
+def test_trajectory_height_moves_every_joint(clip_joints):
+    motions = np.stack([clip_joints["012314"][s : s + 65] for s in (0, 60)])
+    feats = pipeline.encode_motions(motions, "reference")
+    lift = 0.05 * np.sin(np.arange(64) / 5.0).astype(np.float32)
+
+    def bob(f):  # a stand-in model: the encoded root, its height raised by lift(t)
+        out = np.array(f, copy=True)
+        out[..., 3] += lift
+        return out
+
+    moved = codec.decode(pipeline.features_with_trajectory(feats, bob, "reference", "trajectory"))
+    kept = codec.decode(pipeline.features_with_trajectory(feats, bob, "reference", "ground"))
+    np.testing.assert_allclose(kept, codec.decode(feats), atol=2e-5)
+    step = np.asarray(moved - kept)
+    # every joint moves by the same vertical amount, lift(t) up to the re-encoding's floor shift
+    np.testing.assert_allclose(step[..., [0, 2]], 0.0, atol=2e-5)
+    rise = step[..., 1] - step[:, :1, :1, 1]
+    np.testing.assert_allclose(rise, np.broadcast_to((lift - lift[0])[None, :, None], rise.shape),
+                               atol=2e-5)

@@ -3,6 +3,7 @@ the HumanML3D-22 adapter on the shared clips."""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -103,24 +104,168 @@ def test_leading_axes_and_jit(prior, perturbed):
 # --- HumanML3D adapter ---------------------------------------------------------------------
 
 
-def test_humanml_scores_on_shared_clips(prior, clip_joints):
-    flags = {c: np.asarray(pr.check_humanml22(prior, j)) for c, j in clip_joints.items()}
-    full = {c: int((f.sum(1) == 13).sum()) for c, f in flags.items()}
-    # Measured (and reproduced by the NumPy port): kick 18/116, tennis 151/170.
-    assert full == {"000000": 18, "012314": 151}
-    assert flags["000000"][:, [9, 12]].mean() < 0.35  # the kick's feet fail (NaN foot planes)
-    assert flags["012314"][:, 1].all() and flags["012314"][:, 4].all()  # collars valid by rule
+@pytest.fixture(scope="module")
+def uncalibrated(prior):
+    return pr.with_check_mode(prior, "uncalibrated")
 
 
-def test_humanml_spine3_head_and_collar_occupancy(prior, clip_joints):
+def _flags13(flags16: np.ndarray) -> np.ndarray:
+    """The adapter's 13 flags from the 17-joint flags, collars valid by rule."""
+    out = flags16[:, [b if b >= 0 else 0 for b in pr.LIMB_TO_PRIOR_BONE]].copy()
+    out[:, list(pr.COLLAR_BONES)] = True
+    return out
+
+
+def test_default_check_passes_most_real_frames(prior, clip_joints):
+    assert prior.check_mode == pr.DEFAULT_CHECK_MODE == "calibrated"
+    for clip, joints in clip_joints.items():
+        flags = np.asarray(pr.check_humanml22(prior, joints))
+        assert (flags.sum(1) == 13).mean() >= 0.8, clip  # real human poses
+        assert flags[:, list(pr.COLLAR_BONES)].all()  # collars valid by rule
+
+
+def test_foot_planes_exist_exactly_where_the_shin_was_seen(np_prior):
+    # The prior stores a foot plane only for shin bins in the shin's occupancy mask.
+    for shin, foot in ((6, 7), (9, 10)):
+        stored = np.isfinite(np_prior.sep_plane[foot]).all(-1)
+        np.testing.assert_array_equal(stored, np_prior.angle_sprd[shin])
+
+
+def test_calibration_matches_numpy_reference(prior, np_prior, real_poses):
+    poses, _ = real_poses
+    p17 = np.asarray(pr.humanml_to_prior17(poses)).astype(np.float64)
+    offsets = np.asarray(prior.knee_offset, np.float64)
+    ref = np.stack([
+        numpy_prior.is_valid(numpy_prior.calibrate_pose(p.T, np_prior, offsets), np_prior)
+        for p in p17
+    ])
+    np.testing.assert_array_equal(np.asarray(pr.check_humanml22(prior, poses)), _flags13(ref))
+
+
+def test_calibration_moves_straight_shins_into_the_prior(prior, np_prior, clip_joints):
+    """Straight legs (thigh-shin angle under 20 degrees) of the kick clip: uncalibrated, most
+    shin bins lie outside the prior's shin occupancy (so their feet have no plane); calibrated,
+    they lie inside and the feet pass."""
+    kick = clip_joints["000000"]
+    p17 = np.asarray(pr.humanml_to_prior17(kick)).astype(np.float64)
+    offsets = np.asarray(prior.knee_offset, np.float64)
+    seen = {False: [], True: []}
+    straight = []
+    for p in p17:
+        for calibrated in seen:
+            pose = numpy_prior.calibrate_pose(p.T, np_prior, offsets) if calibrated else p.T
+            bins = {}
+            numpy_prior.is_valid(pose, np_prior, bins)
+            seen[calibrated].append([
+                np_prior.angle_sprd[cell][int(bins[shin][0]), int(bins[shin][1])]
+                for shin, cell in ((10, 6), (14, 9))
+            ])
+        angles = []
+        for hip, knee, ankle in ((9, 10, 11), (13, 14, 15)):
+            thigh, shin = p[hip] - p[knee], p[knee] - p[ankle]
+            cos = thigh @ shin / np.linalg.norm(thigh) / np.linalg.norm(shin)
+            angles.append(np.degrees(np.arccos(cos)))
+        straight.append(angles)
+    straight = np.asarray(straight) < 20.0
+    before, after = np.asarray(seen[False]), np.asarray(seen[True])
+    assert straight.sum(0).min() > 50
+    assert before[straight].mean() < 0.3 and after[straight].mean() > 0.95
+    feet = list(pr.FOOT_BONES)
+    cal = np.asarray(pr.check_humanml22(prior, kick))[:, feet]
+    raw = np.asarray(pr.check_humanml22(pr.with_check_mode(prior, "uncalibrated"), kick))[:, feet]
+    assert raw[straight].mean() < 0.3 and cal[straight].mean() > 0.95
+
+
+def test_modes_differ_only_at_the_legs(prior, real_poses):
+    poses, _ = real_poses
+    flags = {m: np.asarray(pr.check_humanml22(pr.with_check_mode(prior, m), poses))
+             for m in pr.CHECK_MODES}
+    legs = list(pr.SHIN_BONES + pr.FOOT_BONES)
+    rest = [b for b in range(13) if b not in legs]
+    for mode in pr.CHECK_MODES:
+        np.testing.assert_array_equal(flags[mode][:, rest], flags["uncalibrated"][:, rest])
+    assert flags["no-feet"][:, list(pr.FOOT_BONES)].all()
+    shins = list(pr.SHIN_BONES)
+    np.testing.assert_array_equal(flags["no-feet"][:, shins], flags["uncalibrated"][:, shins])
+    assert (flags["calibrated"] != flags["uncalibrated"])[:, legs].any()
+    with pytest.raises(ValueError, match="check_mode"):
+        pr.with_check_mode(prior, "auto")
+
+
+def _turn_lower_legs(joints: np.ndarray, np_prior, offsets) -> np.ndarray:
+    """HumanML3D joints with each ankle and foot turned at the knee by the NumPy reference."""
+    q = joints[..., list(bones.REFLECT)].astype(np.float64)
+    out = q.copy()
+    for t, pose in enumerate(q[:, list(pr.HUMANML_TO_PRIOR)]):
+        moved = numpy_prior.calibrate_pose(pose.T, np_prior, offsets).T
+        out[t, [8, 11, 7, 10]] = moved[[11, 12, 15, 16]]  # r ankle, r foot, l ankle, l foot
+    return out[..., list(bones.REFLECT)].astype(np.float32)
+
+
+def test_estimate_knee_offset_recovers_an_injected_offset(prior, np_prior, clip_joints):
+    kick = clip_joints["000000"]
+    base = pr.estimate_knee_offset(prior, kick)
+    # Where the default constants come from (their comment): this clip's straight knees.
+    np.testing.assert_allclose(np.degrees(base), pr.HUMANML_KNEE_OFFSET_DEG, atol=0.05)
+    extra = np.radians([4.0, -3.0])
+    moved = _turn_lower_legs(kick, np_prior, -extra)  # raises each frontal angle by `extra`
+    np.testing.assert_allclose(pr.estimate_knee_offset(prior, moved), base + extra, atol=5e-3)
+    recalibrated = pr.with_calibration(prior, knee_offset=base + extra)
+    np.testing.assert_array_equal(
+        np.asarray(pr.check_humanml22(recalibrated, moved))[:, list(pr.FOOT_BONES)],
+        np.asarray(pr.check_humanml22(prior, kick))[:, list(pr.FOOT_BONES)],
+    )
+
+
+def test_estimates_reject_bad_input(prior, clip_joints):
+    with pytest.raises(DataError, match=r"joints: shape \(4, 21, 3\)"):
+        pr.estimate_knee_offset(prior, np.zeros((4, 21, 3), np.float32))
+    bad = clip_joints["000000"][:3].copy()
+    bad[1, 4, 0] = np.nan
+    with pytest.raises(DataError, match="joints: expected finite"):
+        pr.estimate_collar_range(prior, bad)
+    with pytest.raises(DataError, match="no straight-knee frame for the right leg"):
+        pr.estimate_knee_offset(prior, clip_joints["012314"])  # tennis: knees always bent
+    with pytest.raises(ValueError, match="max_flexion_deg"):
+        pr.estimate_knee_offset(prior, clip_joints["000000"], max_flexion_deg=0.0)
+    with pytest.raises(ValueError, match="knee_offset"):
+        pr.with_calibration(prior, knee_offset=[0.1])
+    with pytest.raises(ValueError, match="collar_half_angle"):
+        pr.with_calibration(prior, collar_half_angle=[0.1, np.inf])
+
+
+def test_collar_range_rule(prior, real_poses):
+    poses, _ = real_poses
+    axis, half = pr.estimate_collar_range(prior, poses)
+    # Where the default cones come from (their comment): the shared clips.
+    np.testing.assert_allclose(axis, np.asarray(prior.collar_axis), atol=1e-3)
+    np.testing.assert_allclose(np.degrees(half), pr.HUMANML_COLLAR_HALF_ANGLE_DEG, atol=0.1)
+    flags = np.asarray(pr.check_humanml22(prior, poses, collar_rule="range"))
+    assert flags[:, list(pr.COLLAR_BONES)].all()
+    # A collar 2 degrees inside its cone passes, 2 degrees outside fails.
+    for side in range(2):
+        centre = np.asarray(prior.collar_axis[side], np.float64)
+        normal = np.cross(centre, [0.0, 1.0, 0.0])
+        normal /= np.linalg.norm(normal)
+        half = float(np.arccos(prior.collar_cos[side]))
+        for margin, inside in ((-2.0, True), (2.0, False)):
+            d = np.tile(centre, (2, 1))
+            d[side] = numpy_prior.rotate(normal, half + np.radians(margin), centre)
+            got = np.asarray(pr._collar_in_range(prior, d.astype(np.float32)))
+            assert bool(got[side]) is inside
+
+
+def test_humanml_spine3_head_and_collar_occupancy(uncalibrated, clip_joints):
     tennis = clip_joints["012314"]
-    spine3 = np.asarray(pr.check_humanml22(prior, tennis, head_bone="spine3"))
-    assert int((spine3.sum(1) == 13).sum()) == 158  # 93%: the facts' table
+    spine3 = np.asarray(pr.check_humanml22(uncalibrated, tennis, head_bone="spine3"))
+    assert int((spine3.sum(1) == 13).sum()) == 158  # 93%: the facts' table (uncalibrated)
     assert spine3[:, 0].all()
-    occ = np.asarray(pr.check_humanml22(prior, tennis, collar_rule="occupancy"))
+    occ = np.asarray(pr.check_humanml22(uncalibrated, tennis, collar_rule="occupancy"))
     np.testing.assert_array_equal(
         occ[:, [0, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12]],
-        np.asarray(pr.check_humanml22(prior, tennis))[:, [0, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12]],
+        np.asarray(pr.check_humanml22(uncalibrated, tennis))[
+            :, [0, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12]
+        ],
     )
     assert occ[:, [1, 4]].mean() > 0.9
 
@@ -204,14 +349,15 @@ def test_fallback_prior_is_explicit_and_behaves(prior):
 
 
 def test_local_direction_form_equals_joint_form(prior, real_poses):
-    import jax
-
     poses, _ = real_poses
+    poses = poses[::2][:128]  # with the noisy copies, one batch bucket (256) for every check
     rng = np.random.default_rng(4)
     noisy = np.concatenate([poses, poses + rng.normal(0, 0.05, poses.shape).astype(np.float32)])
     dirs, _ = jax.jit(bones.to_local)(noisy, prior.frame_spec)
-    for rule in pr.COLLAR_RULES:
-        local = np.asarray(jax.jit(jax.vmap(lambda d, r=rule: pr.check_local(prior, d, r)))(dirs))
-        joint = np.asarray(pr.check_humanml22(prior, noisy, collar_rule=rule))
+    for mode, rule in (("calibrated", "valid"), ("calibrated", "range"),
+                       ("uncalibrated", "occupancy")):
+        p = pr.with_check_mode(prior, mode)
+        local = np.asarray(jax.jit(jax.vmap(lambda d, r=rule, p=p: pr.check_local(p, d, r)))(dirs))
+        joint = np.asarray(pr.check_humanml22(p, noisy, collar_rule=rule))
         assert joint[len(poses):].mean() < 0.95  # the noise makes bones fail
-        np.testing.assert_array_equal(local, joint)
+        np.testing.assert_array_equal(local, joint, err_msg=f"{mode} {rule}")

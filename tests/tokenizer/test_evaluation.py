@@ -27,13 +27,6 @@ class ShiftedRoot:
         return out, codes
 
 
-@pytest.fixture(scope="module")
-def toy_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("toy")
-    toy.write_toy_dataset(root, clips=14, seed=0, progress=False)
-    return root
-
-
 def test_mpjpe_utilization_and_groups_by_hand(toy_root):
     result = driver.evaluate(ShiftedRoot(0.022), toy_root, "all", batch_size=4)
     # only the root joint moves (ric heights are absolute), so MPJPE = 22 mm / 22 joints
@@ -136,8 +129,19 @@ def test_cli_train_eval_encode_decode_tokenize(toy_root, tmp_path, capsys):
         == 0
     )
     result = json.loads(out_json.read_text())
-    assert set(result) >= {"mpjpe_mm", "mpjpe_mm_by_group", "utilization", "perplexity", "clips"}
+    assert set(result) >= {"mpjpe_mm", "mpjpe_mm_by_group", "utilization", "perplexity", "clips",
+                           "mpjpe_true_root_mm", "root_fde_mm"}
     assert result["mpjpe_mm"] > 0 and 0 < result["utilization"] <= 1
+    # run.json says which statistics the run normalised with: the checkpoint's
+    record = json.loads((work / "run.json").read_text())["normalization"]
+    tokenizer = driver.load_tokenizer(work)
+    assert record["fingerprint"] == tokenizer.normalizer.fingerprint()
+    assert record["mode"] == "evaluator" and record["source"].startswith("derived")
+    argv = ["tokenizer", "eval", "--workdir", str(work), "--data", str(toy_root), "--split",
+            "test", "--crops", "eval", "--out", str(tmp_path / "crops.json")]
+    assert main(argv) == 0
+    crops = json.loads((tmp_path / "crops.json").read_text())
+    assert crops["crops"] == "eval" and crops["frames"] < result["frames"]
     feats = layout.load_features(toy_root, "000000")
     np.save(tmp_path / "f.npy", feats)
     assert (

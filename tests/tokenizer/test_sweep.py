@@ -2,10 +2,7 @@
 
 import json
 
-import pytest
-
 from bmocap_jax.cli.main import main
-from bmocap_jax.data import toy
 from bmocap_jax.stages import sweep
 
 EXPERIMENT = """
@@ -18,13 +15,6 @@ def get_config():
 def sweep():
     return [{"model.num_codes": 16}, {"model.num_codes": 32}]
 """  # noqa: E501 -- experiment file text written verbatim; keep the string unchanged
-
-
-@pytest.fixture(scope="module")
-def toy_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("toy")
-    toy.write_toy_dataset(root, clips=14, seed=0, progress=False)
-    return root
 
 
 def test_sweep_runs_members_and_reproduces(toy_root, tmp_path, capsys):
@@ -50,8 +40,14 @@ def test_sweep_runs_members_and_reproduces(toy_root, tmp_path, capsys):
     )
     rows = json.loads((work / "results.json").read_text())
     assert [r["model.num_codes"] for r in rows] == [16, 32]
-    assert all(r["mpjpe_mm[test]"] > 0 and r["mpjpe_mm[ood]"] > 0 for r in rows)
+    assert all(r["mpjpe_global_mm[test]"] > 0 and r["mpjpe_global_mm[ood]"] > 0 for r in rows)
+    for r in rows:  # the table's numbers are the member's own evaluation files
+        ev = json.loads((work / r["member"] / "eval_ood.json").read_text())
+        assert r["mpjpe_global_mm[ood]"] == ev["mpjpe_mm"] == ev["mpjpe_global_mm"]
+        log = [json.loads(line) for line in (work / r["member"] / "log.jsonl").open()]
+        assert r["active_codes[train]"] == log[-1]["active_codes"]
     assert (work / "results.md").read_text().count("\n") == 4
+    assert (work / "codebook_use.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     names = {sweep.member_name({"model.num_codes": 16}), sweep.member_name({"model.num_codes": 32})}
     assert {p.name for p in work.iterdir() if p.is_dir()} == names
     member = json.loads(
@@ -60,4 +56,6 @@ def test_sweep_runs_members_and_reproduces(toy_root, tmp_path, capsys):
     assert member["seed"] == 123 and member["overrides"] == {"model.num_codes": 16}
     # running again reproduces the same numbers (finished members are restored, not retrained)
     again = sweep.run_sweep(exp, work, toy_root, None, eval_splits=["test", "ood"], progress=False)
-    assert [r["mpjpe_mm[test]"] for r in again] == [r["mpjpe_mm[test]"] for r in rows]
+    assert [r["mpjpe_global_mm[test]"] for r in again] == [
+        r["mpjpe_global_mm[test]"] for r in rows
+    ]

@@ -28,13 +28,6 @@ TINY = [
 
 
 @pytest.fixture(scope="module")
-def toy_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("toy")
-    toy.write_toy_dataset(root, clips=14, seed=0, progress=False)
-    return root
-
-
-@pytest.fixture(scope="module")
 def synthetic_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("syn")
     toy.write_toy_dataset(root, clips=14, seed=9, holdout=(), progress=False)
@@ -62,7 +55,9 @@ def test_smooth_l1_and_loss_parts_by_hand():
 
 def test_learning_rate_schedule_warmup_and_milestones():
     sched = steps.learning_rate_schedule(
-        tc.OptimConfig(lr=2e-4, warmup_steps=1000, milestones=(5000,), gamma=0.05)
+        tc.OptimConfig(lr=2e-4, warmup_steps=1000, milestones=(5000,), milestone_fractions=(),
+                       gamma=0.05),
+        total_steps=20_000,
     )
     np.testing.assert_allclose(sched(0), 2e-4 / 1000, rtol=1e-6)
     np.testing.assert_allclose(sched(999), 2e-4, rtol=1e-6)
@@ -70,10 +65,26 @@ def test_learning_rate_schedule_warmup_and_milestones():
     np.testing.assert_allclose(sched(5000), 1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("total", [3_000, 500_000])
+def test_milestone_fraction_scales_with_the_run(total):
+    """The paper preset decays at 2/3 of whatever run.steps is (T2M-GPT's 200k of 300k), so a
+    500k run spends 1/3 at the low rate, not 3/5; absolute milestones stay available."""
+    optim = tc.PAPER.optim
+    sched = steps.learning_rate_schedule(optim, total)
+    cut = round(total * 2 / 3)
+    np.testing.assert_allclose(sched(cut - 1), optim.lr, rtol=1e-6)
+    np.testing.assert_allclose(sched(cut), optim.lr * optim.gamma, rtol=1e-5)
+    t2mgpt = tc.apply_overrides(tc.PAPER, ["optim.milestone_fractions=[]",
+                                           "optim.milestones=[200000]"]).optim
+    both = steps.learning_rate_schedule(t2mgpt, total)
+    expected = optim.lr * (optim.gamma if total > 200_000 else 1.0)
+    np.testing.assert_allclose(both(total - 1), expected, rtol=1e-5)
+
+
 def test_train_step_compiles_once_and_codebook_outside_optimizer():
     cfg = tc.get_config("cpu_small", TINY)
     model = steps.build_model(cfg.model, cfg.quantizer)
-    tx = steps.make_optimizer(cfg.optim)
+    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
     state = steps.init_state(model, tx, 0, 32)
     assert "codebook" not in jax.tree_util.tree_structure(state.params).__repr__()
 
