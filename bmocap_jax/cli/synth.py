@@ -61,6 +61,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="source clips evolved together as one largefiles group, >= 1 (default 16)",
     )
+    p.add_argument(
+        "--calibrate-knees", action="store_true",
+        help="estimate the prior check's knee offsets from the source clips' straight-knee "
+        "frames (default: the SMPL skeleton's, right for HumanML3D)",
+    )
     add_strict_argument(p)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="e.g. --set evolution.generations=5 --set synthesis.frames=65")
@@ -95,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
     synth.check_config(cfg)
     prior = prior_from_args(args)
     summary = synth.synthesize_dataset(
-        args.data, args.out, cfg, prior, args.trajectory, strict=args.strict
+        args.data, args.out, cfg, prior, args.trajectory, strict=args.strict,
+        calibrate_knees=args.calibrate_knees,
     )
     if summary["redone_shards"]:
         print(

@@ -158,6 +158,22 @@ def physics_of_folders(real: str | Path, synthetic: str | Path, split: str = "al
     return physics_comparison(*sets)
 
 
+CALIBRATION_FRAMES = 20_000  # source frames (evenly sampled) the knee offsets are estimated on
+
+
+def knee_calibration(prior, clips):
+    """The prior with the knee offsets of the source clips' skeleton
+    (`synthesis.prior.estimate_knee_offset` on up to CALIBRATION_FRAMES of their frames)."""
+    from bmocap_jax.synthesis import prior as prior_lib
+
+    frames = np.concatenate([c.joints for c in clips])
+    step = max(1, -(-len(frames) // CALIBRATION_FRAMES))
+    offsets = prior_lib.estimate_knee_offset(prior, frames[::step])
+    print("knee calibration from the source clips: right {:.1f}, left {:.1f} degrees".format(
+        *np.degrees(offsets)))
+    return prior_lib.with_calibration(prior, knee_offset=offsets)
+
+
 def synthesize_dataset(
     data: str | Path,
     out: str | Path,
@@ -167,8 +183,12 @@ def synthesize_dataset(
     progress: bool = True,
     max_shards: int | None = None,
     strict: bool = False,
+    calibrate_knees: bool = False,
 ) -> dict:
     """Run (or resume) synthesis from DATA into OUT; returns a summary.
+
+    `calibrate_knees` replaces the prior's knee offsets (those of the SMPL skeleton by default)
+    by the ones the straight-knee frames of the source clips give (`knee_calibration`).
 
     Source clips the split lists but synthesis cannot use are printed (a count, on stderr) and
     listed under `clips` in OUT/provenance.json; with `strict` they are an error. On resume
@@ -184,10 +204,14 @@ def synthesize_dataset(
     if not loaded.clips:
         raise DataError(f"{data} [{cfg.split}]: no source clips ({loaded.summary()})")
     clips = loaded.clips
+    if calibrate_knees:
+        prior = knee_calibration(prior, clips)
     coverage = None
     if cfg.evolution.selection == "coverage":
         coverage = real_bone_histograms(clips, prior)
     config = {"synth": config_base.to_dict(cfg), "source": str(data), "prior": prior.name,
+              "check_mode": prior.check_mode,
+              "knee_offset_deg": [round(float(v), 3) for v in np.degrees(prior.knee_offset)],
               "trajectory": None if trajectory is None else str(trajectory)}
     previous = out / "provenance.json"
     if previous.is_file():

@@ -168,3 +168,19 @@ def test_trajectory_height_moves_every_joint(clip_joints):
     rise = step[..., 1] - step[:, :1, :1, 1]
     np.testing.assert_allclose(rise, np.broadcast_to((lift - lift[0])[None, :, None], rise.shape),
                                atol=2e-5)
+
+
+def test_knees_calibrated_on_the_source_clips(source, prior, tmp_path, capsys):
+    """The embedded skeleton's knees lie in the hip-ankle plane (two-bone IK), so its own
+    offsets are a few degrees where the SMPL ones are 13-16; they are recorded with the run."""
+    clips = layout.load_split(source, "train", joints=True).clips
+    calibrated = synth.knee_calibration(prior, clips)
+    own = np.degrees(np.asarray(calibrated.knee_offset))
+    assert np.abs(own).max() < 4.0 and np.abs(np.degrees(np.asarray(prior.knee_offset))).min() > 10
+    out = tmp_path / "syn"
+    synth.synthesize_dataset(source, out, SMALL, prior, progress=False, max_shards=1,
+                             calibrate_knees=True)
+    config = json.loads((out / "provenance.json").read_text())["config"]
+    np.testing.assert_allclose(config["knee_offset_deg"], own, atol=1e-3)
+    assert config["check_mode"] == "calibrated"
+    assert "knee calibration from the source clips" in capsys.readouterr().out
