@@ -39,10 +39,12 @@ def main(shared: Path, toy_root: Path) -> dict:
     out["grew"] = len(small.poses) > 40
     out["chunk_capacity_poses"] = _equal(small.poses, large.poses)
     out["chunk_capacity_scores"] = _equal(small.score, large.score)
-    # 64-pair chunks, G = 3, with Mer on: a prefix of the 4-generation default run
+    # 64-pair chunks, G = 3, with Mer on: a prefix of a 4-generation run in 1024-pair chunks
+    # (the program compiled above: fewer compiles)
     short = ev.evolve(None, poses, ev.EvolutionParams(generations=3, pair_chunk=64), prior,
                       capacity=4096)
-    longer = ev.evolve(None, poses, ev.EvolutionParams(generations=4), prior)
+    longer = ev.evolve(None, poses, ev.EvolutionParams(generations=4, pair_chunk=1024), prior,
+                       capacity=4096)
     n = len(short.poses)
     out["multi_chunk"] = bool(short.stats.candidates.sum(0)[-1] > 2 * 64)
     out["prefix_poses"] = len(longer.poses) > n and _equal(short.poses, longer.poses[:n])
