@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bmocap_jax.data.sources import pad_clips
 from bmocap_jax.skeleton import topology as topo
 
 Array = jax.Array
@@ -146,13 +147,10 @@ def clip_set_metrics(clips, floor: float = 0.0, fps: float = topo.FPS) -> dict[s
         return {}
     length = -(-max(len(c) for c in clips) // 64) * 64
     parts: dict[str, list] = {}
+    empty = np.zeros((0, topo.NUM_JOINTS, 3), np.float32)
     for start in range(0, len(clips), CLIP_BATCH):
         chunk = clips[start : start + CLIP_BATCH]
-        joints = np.zeros((CLIP_BATCH, length, topo.NUM_JOINTS, 3), np.float32)
-        mask = np.zeros((CLIP_BATCH, length), bool)
-        for i, c in enumerate(chunk):
-            joints[i, : len(c)], joints[i, len(c) :] = c, c[-1]
-            mask[i, : len(c)] = True
+        joints, mask = pad_clips(chunk + [empty] * (CLIP_BATCH - len(chunk)), length=length)
         out = physics_metrics(joints, mask, floor=floor, fps=fps)
         for k, v in out.items():
             parts.setdefault(k, []).append(np.asarray(v)[: len(chunk)])

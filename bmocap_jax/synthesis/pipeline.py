@@ -112,8 +112,9 @@ def _bucket(p: int) -> int:
     return max(64, 1 << max(0, (p - 1).bit_length()))
 
 
-def _pad_batch(x: np.ndarray) -> np.ndarray:
-    extra = _bucket(x.shape[0]) - x.shape[0]
+def _pad_batch(x: np.ndarray, size: int | None = None) -> np.ndarray:
+    """x padded with copies of its first row to `size` rows (default: its bucket)."""
+    extra = (_bucket(x.shape[0]) if size is None else size) - x.shape[0]
     return np.concatenate([x, np.repeat(x[:1], extra, axis=0)]) if extra else x
 
 
@@ -167,8 +168,8 @@ def motion_block(start, end, params: SynthesisParams, recover: RecoverFn | None)
     """At most MOTION_BLOCK pose pairs -> (features (P, T-1, 263), new_joints (P, T-1, 22, 3)).
     Every call computes a full block (padded), so a motion's bits never depend on its shard."""
     p = start.shape[0]
-    pad = lambda x: np.concatenate([x, np.repeat(x[:1], MOTION_BLOCK - p, axis=0)])
-    start, end = pad(np.asarray(start)), pad(np.asarray(end))
+    start = _pad_batch(np.asarray(start), MOTION_BLOCK)
+    end = _pad_batch(np.asarray(end), MOTION_BLOCK)
     motions = interpolation.interpolate_pairs(start, end, params.frames, params.hierarchical)
     if params.height == "ground":
         motions = interpolation.ground_each_frame(motions)
