@@ -178,6 +178,47 @@ def positive_float(text: str) -> float:
     return value
 
 
+def add_distributed_arguments(parser: argparse.ArgumentParser) -> None:
+    """--distributed and its coordinator flags, for the commands that run on several processes
+    (the training commands and synth)."""
+    group = parser.add_argument_group("several processes (JAX's multi-process runtime)")
+    group.add_argument(
+        "--distributed",
+        action="store_true",
+        help="run as one of several processes: one global device mesh, each process reading "
+        "its part of every batch (also on when Slurm, Open MPI or JAX_COORDINATOR_ADDRESS with "
+        "JAX_NUM_PROCESSES say there are several processes)",
+    )
+    group.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                       help="process 0's address and a free port (implies --distributed)")
+    group.add_argument("--num-processes", type=positive_int, default=None, metavar="N")
+    group.add_argument("--process-id", type=non_negative_int, default=None, metavar="I")
+
+
+def start_distributed(args: argparse.Namespace) -> None:
+    """Join the multi-process runtime when the flags or the cluster ask for it (says so on
+    stderr); processes other than 0 then print nothing on stdout."""
+    import os
+    import sys
+
+    from bmocap_jax.infra import distributed
+
+    found = distributed.cluster_detected()
+    if not (args.distributed or args.coordinator or found):
+        return
+    index, count = distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    import jax
+
+    how = "flags" if (args.distributed or args.coordinator) else found
+    print(
+        f"process {index} of {count} (from {how}): {jax.device_count()} devices in all, "
+        f"{jax.local_device_count()} here; process 0 writes the logs and records",
+        file=sys.stderr,
+    )
+    if index:
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the rest of the process)
+
+
 def add_strict_argument(parser: argparse.ArgumentParser) -> None:
     """--strict, for every command that reads a dataset split for training or synthesis."""
     parser.add_argument(

@@ -9,7 +9,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from bmocap_jax.cli.arguments import non_negative_int, positive_int
+from bmocap_jax.cli.arguments import (
+    add_distributed_arguments,
+    non_negative_int,
+    positive_int,
+    start_distributed,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,6 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_distributed_arguments(train)
     train.set_defaults(func=run_train)
 
     conv = cmds.add_parser(
@@ -118,6 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_train(args: argparse.Namespace) -> int:
     from bmocap_jax.stages import evaluator as driver
 
+    start_distributed(args)
     evaluator = driver.train_from_preset(
         args.data,
         args.workdir,

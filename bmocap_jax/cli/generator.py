@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from bmocap_jax.cli.arguments import add_generation_arguments, check_resume, generation_models
+from bmocap_jax.cli.arguments import (
+    add_distributed_arguments,
+    add_generation_arguments,
+    check_resume,
+    generation_models,
+    start_distributed,
+)
 from bmocap_jax.configs import generator as generator_config
 from bmocap_jax.data import text_tokens
 from bmocap_jax.errors import ConfigError
@@ -47,6 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="e.g. --set run.steps=500 --set init.token_rows=keep",
     )
     train.add_argument("--resume", action="store_true", help="continue the run in --workdir")
+    add_distributed_arguments(train)
     val = train.add_argument_group(
         "validation (T2M-GPT's: greedy generations of the val split every run.eval_every steps; "
         "the lowest FID is kept in WORKDIR/best_fid)"
@@ -97,6 +104,7 @@ def resolve_config(args: argparse.Namespace) -> generator_config.GeneratorConfig
 def run_train(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
     check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
+    start_distributed(args)
     validate = validation_from_args(args, cfg)
     out = driver.train(
         cfg, args.workdir, args.tokens, args.text_features, init_from=args.init, validate=validate

@@ -6,7 +6,13 @@ import argparse
 from pathlib import Path
 
 from bmocap_jax import fileio
-from bmocap_jax.cli.arguments import add_strict_argument, check_resume, positive_int
+from bmocap_jax.cli.arguments import (
+    add_distributed_arguments,
+    add_strict_argument,
+    check_resume,
+    positive_int,
+    start_distributed,
+)
 from bmocap_jax.configs import tokenizer as tokenizer_config
 from bmocap_jax.stages import tokenizer as driver
 
@@ -46,6 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "DATA's Mean/Std; which was used is recorded in WORKDIR/run.json)",
     )
     add_strict_argument(train)
+    add_distributed_arguments(train)
     train.set_defaults(func=run_train)
 
     ev = cmds.add_parser(
@@ -122,6 +129,7 @@ def run_train(args: argparse.Namespace) -> int:
             cfg = tokenizer_config.apply_overrides(cfg, ["data.ratio=1:0"])
             print("no --synthetic data given: training on real data only (ratio 1:0)")
     check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
+    start_distributed(args)
     out = driver.train(
         cfg, args.workdir, args.data, args.synthetic, init_from=args.init_from, strict=args.strict
     )

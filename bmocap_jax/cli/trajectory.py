@@ -6,7 +6,13 @@ import argparse
 from pathlib import Path
 
 from bmocap_jax import fileio
-from bmocap_jax.cli.arguments import add_strict_argument, check_resume, positive_int
+from bmocap_jax.cli.arguments import (
+    add_distributed_arguments,
+    add_strict_argument,
+    check_resume,
+    positive_int,
+    start_distributed,
+)
 from bmocap_jax.configs import trajectory as trajectory_config
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.stages import trajectory as driver
@@ -43,6 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     train.add_argument("--seed", type=int, default=None, help="shorthand for --set run.seed=S")
     train.add_argument("--resume", action="store_true", help="continue the run in WORKDIR")
     add_strict_argument(train)
+    add_distributed_arguments(train)
     train.set_defaults(func=run_train)
 
     ev = cmds.add_parser(
@@ -94,6 +101,7 @@ def resolve_config(args: argparse.Namespace) -> trajectory_config.TrajectoryConf
 def run_train(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
     check_resume(args.workdir, args.resume, driver.CHECKPOINTS)
+    start_distributed(args)
     data = args.data if args.data is not None else driver.embedded_data(args.workdir)
     out = driver.train(cfg, args.workdir, data, strict=args.strict)
     last = out["last"]

@@ -83,6 +83,20 @@ def report_skipped(loaded: LoadResult, root, split: str, record: str) -> dict:
     return report
 
 
+def process_batches(
+    elements: grain.MapDataset, batch_size: int, process: tuple[int, int] = (0, 1)
+) -> grain.MapDataset:
+    """Batches of `batch_size` consecutive elements (the last partial one dropped), of which
+    process i of n reads rows i*b .. (i+1)*b - 1 (b = batch_size / n) and computes no other:
+    the global batch k is the same for any process count, and so is the iterator state."""
+    index, count = process
+    if batch_size % count:
+        raise ConfigError(f"data.batch_size {batch_size} is not divisible by {count} processes")
+    if count == 1:
+        return elements.batch(batch_size, drop_remainder=True)
+    return elements.batch(batch_size // count, drop_remainder=True).slice(slice(index, None, count))
+
+
 def window_dataset(
     clips: FeatureClips, window: int, seed: int, mean: np.ndarray, std: np.ndarray
 ) -> grain.MapDataset:
@@ -116,8 +130,10 @@ def training_batches(
     seed: int,
     mean: np.ndarray,
     std: np.ndarray,
+    process: tuple[int, int] = (0, 1),
 ) -> grain.MapDataset:
-    """Batches {'features': (B, window, D), 'source': (B,)} mixing real and synthetic by ratio."""
+    """Batches {'features': (B, window, D), 'source': (B,)} mixing real and synthetic by ratio
+    (this process's rows of them: `process_batches`)."""
     real_weight, syn_weight = ratio
     parts, weights = [], []
     if real_weight > 0:
@@ -132,7 +148,7 @@ def training_batches(
         parts.append(window_dataset(synthetic, window, seed + 1, mean, std).map(_strip))
         weights.append(syn_weight)
     mixed = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights=weights)
-    return mixed.batch(batch_size, drop_remainder=True)
+    return process_batches(mixed, batch_size, process)
 
 
 def iterate_padded(
@@ -169,16 +185,17 @@ def padded_window_batches(
     batch_size: int,
     seed: int,
     start_probability: float = 0.0,
+    process: tuple[int, int] = (0, 1),
 ) -> grain.MapDataset:
     """Infinite, reshuffled-per-epoch batches {'features': (B, max_window, 263),
-    'mask': (B, max_window)}."""
+    'mask': (B, max_window)} (this process's rows of them: `process_batches`)."""
     if not 2 <= min_window <= max_window:
         raise ConfigError(
             "data windows must satisfy 2 <= min_window <= max_window, "
             f"got {min_window}..{max_window}"
         )
-    return (
+    windows = (
         grain.MapDataset.source(clips).seed(seed).shuffle().repeat()
         .random_map(RandomPaddedWindow(min_window, max_window, start_probability))
-        .batch(batch_size, drop_remainder=True)
     )
+    return process_batches(windows, batch_size, process)

@@ -14,6 +14,7 @@ from typing import Any
 import grain
 import numpy as np
 
+from bmocap_jax.data.pipelines import process_batches
 from bmocap_jax.data.text_motion import FPS
 from bmocap_jax.errors import ConfigError, DataError
 
@@ -309,6 +310,7 @@ def text_token_batches(
     block_size: int = BLOCK_SIZE,
     num_codes: int,
     seed: int,
+    process: tuple[int, int] = (0, 1),
 ) -> grain.MapDataset:
     """Infinite, reshuffled-per-epoch batches {'text_feature': (B, D) float32, 'tokens':
     (B, block_size) int32, 'length': (B,) int32}: source -> seed -> shuffle -> repeat ->
@@ -318,7 +320,8 @@ def text_token_batches(
     optionally `lookup(texts)`), e.g. `stages.text_features.TextFeatures`. Every caption is
     resolved here (DataError naming the missing ones). Randomness comes only from grain's
     per-element generator, so batch k is the same for any worker count and a saved iterator
-    state resumes exactly.
+    state resumes exactly. `process`: (index, count), this process's rows of every batch
+    (`pipelines.process_batches`).
     """
     if batch_size < 1:
         raise ConfigError(f"batch_size must be at least 1, got {batch_size}")
@@ -334,8 +337,8 @@ def text_token_batches(
         raise DataError(f"items with codes outside [0, {num_codes}): {', '.join(bad[:SHOW])}")
     feats, _ = resolve_text_features(items, text_features)
     source = TextTokenSource([np.asarray(it.tokens, np.int32) for it in items], feats)
-    return (
+    samples = (
         grain.MapDataset.source(source).seed(seed).shuffle().repeat()
         .random_map(SampleTextTokens(block_size, num_codes))
-        .batch(batch_size, drop_remainder=True)
     )
+    return process_batches(samples, batch_size, process)

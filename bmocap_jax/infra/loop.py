@@ -4,6 +4,7 @@ batch source and the checkpoint contents."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -14,8 +15,15 @@ import jax
 from jax.sharding import Mesh
 
 from bmocap_jax.errors import ConfigError, DataError
-from bmocap_jax.infra import sharding
+from bmocap_jax.infra import distributed, sharding
 from bmocap_jax.infra.logging import JsonlLogger
+
+
+class _Silent:
+    """The log of a process other than process 0: all processes compute the same metrics."""
+
+    def log(self, record: dict) -> None:
+        pass
 
 
 class BatchSource(Protocol):
@@ -24,12 +32,6 @@ class BatchSource(Protocol):
     def __next__(self) -> dict: ...
 
     def get_state(self) -> dict: ...
-
-
-def _put(batch: dict, mesh: Mesh) -> dict:
-    """Arrays split over the mesh along their leading (batch) axis; scalars replicated."""
-    split, repl = sharding.batch_sharded(mesh), sharding.replicated(mesh)
-    return jax.tree.map(lambda x: jax.device_put(x, split if x.ndim else repl), batch)
 
 
 def check_steps(steps: int, start: int | None, workdir: Path) -> None:
@@ -71,6 +73,8 @@ def run_steps(
 
     `total`: the step the whole run ends at when this call runs only a part of it (one stage of
     several; default `end`): the bar counts to it and only `total` is always logged and saved.
+    With several processes every process runs this loop on its own rows of each batch (the
+    iterator's); process 0 alone writes the log and shows the bar.
     `log_fields` are added to every logged record; a logged `require_finite` metric that is not
     finite raises DataError. `evaluate(step, state)` runs after the log every `evaluate_every`
     steps and at `total`; a non-empty result is logged as its own record.
@@ -80,14 +84,17 @@ def run_steps(
     total = end if total is None else total
     last: dict = {}
     t0 = time.perf_counter()
-    with JsonlLogger(log_path) as log:
-        bar = tqdm(range(start, end), desc=desc, disable=not progress, initial=start, total=total)
+    primary = distributed.is_primary()  # with several processes, process 0 logs and shows
+    with JsonlLogger(log_path) if primary else contextlib.nullcontext(_Silent()) as log:
+        bar = tqdm(range(start, end), desc=desc, disable=not (progress and primary),
+                   initial=start, total=total)
         for step in bar:
             batch = next(iterator)
-            batch = _put({k: batch[k] for k in batch_keys}, mesh)
-            state, metrics = step_fn(state, batch, *step_args)
-            if mesh.size > 1:
-                jax.block_until_ready(metrics)  # multi-device CPU collectives must not pile up
+            batch = sharding.put_batch({k: batch[k] for k in batch_keys}, mesh)
+            with jax.transfer_guard("disallow"):  # the step's data is on device already
+                state, metrics = step_fn(state, batch, *step_args)
+                if mesh.size > 1:
+                    jax.block_until_ready(metrics)  # multi-device CPU collectives: no pile-up
             done = step + 1
             if done % log_every == 0 or done == total:
                 last = {k: float(v) for k, v in jax.device_get(metrics).items()}

@@ -26,7 +26,7 @@ from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.evaluation import metrics, protocol, training
 from bmocap_jax.evaluation.inference import Evaluator
 from bmocap_jax.features.normalization import Normalizer, group_averaged_stats
-from bmocap_jax.infra import loop, sharding
+from bmocap_jax.infra import distributed, loop, sharding
 from bmocap_jax.infra.checkpointing import Checkpointer, abstract_like
 from bmocap_jax.infra.logging import JsonlLogger, write_run_metadata
 from bmocap_jax.infra.state import TrainState
@@ -209,14 +209,15 @@ class StepBatches:
 
 @lru_cache(maxsize=4)
 def _movement_step(settings: training.StepSettings, seed: int):
-    return jax.jit(partial(training.movement_step, settings=settings, seed=seed))
+    step = partial(training.movement_step, settings=settings, seed=seed)
+    return jax.jit(step, donate_argnums=0)
 
 
 @lru_cache(maxsize=4)
 def _match_steps(settings: training.StepSettings):
     """(train step, eval forward) of the co-embedding stage."""
     return (
-        jax.jit(partial(training.match_step, settings=settings)),
+        jax.jit(partial(training.match_step, settings=settings), donate_argnums=0),
         jax.jit(partial(training.match_forward, settings=settings)),
     )
 
@@ -226,10 +227,12 @@ def _match_steps(settings: training.StepSettings):
 
 
 def validate(
-    match_eval, state: TrainState, data: TrainingData, cfg: EvaluatorTrainConfig, seed: int
+    match_eval, state: TrainState, data: TrainingData, cfg: EvaluatorTrainConfig, seed: int,
+    place: Callable[[dict], dict] = lambda batch: batch,
 ) -> dict:
     """Validation loss and R-precision (batches of 32) on fixed validation items (train items if
-    the validation split has fewer than 32); {} when neither has 32 items."""
+    the validation split has fewer than 32); {} when neither has 32 items. `place` puts each
+    batch where the state is (replicated on a mesh over several processes)."""
     items = data.val_items if len(data.val_items) >= EVAL_BATCH else data.items
     if len(items) < EVAL_BATCH:
         return {}
@@ -239,8 +242,8 @@ def validate(
     losses, texts, motions = [], [], []
     for b in range(n_batches):
         idx = order[b * EVAL_BATCH : (b + 1) * EVAL_BATCH]
-        batch = contrastive_batch(data, cfg, seed, b, items=items, indices=idx)
-        loss, (_, t, m) = match_eval(state.params, batch, glove)
+        batch = place(contrastive_batch(data, cfg, seed, b, items=items, indices=idx))
+        loss, (_, t, m) = match_eval(state.params, batch, place({"glove": glove})["glove"])
         losses.append(float(loss))
         texts.append(np.asarray(t))
         motions.append(np.asarray(m))
@@ -268,6 +271,17 @@ def _check_resume(saved: dict, cfg: EvaluatorTrainConfig, where: Path) -> None:
             )
 
 
+def _evaluator_mesh(cfg: EvaluatorTrainConfig):
+    """(mesh, place): one device in a single process (the evaluator is small, its batches
+    too); over several processes, the global mesh with the state and every whole batch
+    replicated on it (`place`), each process feeding its rows of the training batches."""
+    if jax.process_count() == 1:
+        return sharding.make_mesh(1), lambda tree: tree
+    mesh = sharding.training_mesh(None, cfg.batch_size)
+    sharding.training_mesh(None, cfg.movement_batch_size)  # checks it divides too
+    return mesh, lambda tree: sharding.put_replicated(tree, mesh)
+
+
 def train_evaluator(
     data_dir: str | Path,
     workdir: str | Path,
@@ -284,7 +298,7 @@ def train_evaluator(
         tm.Vocabulary(tuple(fileio.read_json(vocab_path))) if vocab_path.is_file() else None
     )
     data = prepare_training_data(data_dir, cfg, vocab)
-    if cfg.text == "vocab" and vocab is None:
+    if cfg.text == "vocab" and vocab is None and distributed.is_primary():
         fileio.write_json(vocab_path, list(data.vocab.words))
     settings = training.StepSettings.from_config(cfg)
     glove = None if data.glove_vectors is None else jnp.asarray(data.glove_vectors)
@@ -299,12 +313,14 @@ def train_evaluator(
         _check_resume(ckpt.read_config(), cfg, workdir)
         state, data_state, _ = ckpt.restore(abstract_like(state))
         start = int(data_state.get("step", int(state.step)))
-    write_run_metadata(workdir, config_dict, seed)
-    if start:
-        with JsonlLogger(workdir / LOG) as log:
-            log.log({"event": "resume", "step": start})
+    if distributed.is_primary():
+        write_run_metadata(workdir, config_dict, seed)
+        if start:
+            with JsonlLogger(workdir / LOG) as log:
+                log.log({"event": "resume", "step": start})
 
-    mesh = sharding.make_mesh(1)  # one device: the evaluator is small, its batches too
+    mesh, place = _evaluator_mesh(cfg)
+    state, glove = place(state), place({"glove": glove})["glove"]
     common = dict(
         log_path=workdir / LOG,
         log_every=cfg.log_every,
@@ -316,7 +332,9 @@ def train_evaluator(
         require_finite="loss",
     )
     if start < cfg.movement_steps:
-        batches = StepBatches(lambda step: movement_batch(data, cfg, seed, step), start)
+        batches = StepBatches(
+            lambda step: distributed.local_rows(movement_batch(data, cfg, seed, step)), start
+        )
         state, _ = loop.run_steps(
             _movement_step(settings, seed),
             state,
@@ -334,12 +352,15 @@ def train_evaluator(
 
     def evaluate(done: int, st: TrainState) -> dict:
         nonlocal validation
-        validation = validate(match_eval, st, data, cfg, seed)
+        validation = validate(match_eval, st, data, cfg, seed, place)
         return {"stage": "val", **validation} if validation else {}
 
     match_start = max(start, cfg.movement_steps)
     if match_start < total:
-        batches = StepBatches(lambda step: contrastive_batch(data, cfg, seed, step), match_start)
+        batches = StepBatches(
+            lambda step: distributed.local_rows(contrastive_batch(data, cfg, seed, step)),
+            match_start,
+        )
         state, _ = loop.run_steps(
             match_step,
             state,
@@ -357,7 +378,7 @@ def train_evaluator(
         )
     ckpt.close()
     if not validation and cfg.steps > 0:
-        validation = validate(match_eval, state, data, cfg, seed)
+        validation = validate(match_eval, state, data, cfg, seed, place)
     params = jax.tree.map(np.asarray, state.params)
     table = params["word_embedding"] if data.glove_vectors is None else data.glove_vectors
     provenance = {
@@ -370,19 +391,22 @@ def train_evaluator(
         "validation": validation,
         "config": config_dict,
     }
-    out = save_evaluator(
-        workdir / EVALUATOR_DIR,
-        params["evaluator"],
-        cfg.model,
-        data.vocab,
-        table,
-        data.mean,
-        data.std,
-        text_kind=cfg.text,
-        max_text_len=cfg.max_text_len,
-        max_motion_length=cfg.max_motion_length,
-        provenance=provenance,
-    )
+    out = workdir / EVALUATOR_DIR
+    if distributed.is_primary():
+        save_evaluator(
+            out,
+            params["evaluator"],
+            cfg.model,
+            data.vocab,
+            table,
+            data.mean,
+            data.std,
+            text_kind=cfg.text,
+            max_text_len=cfg.max_text_len,
+            max_motion_length=cfg.max_motion_length,
+            provenance=provenance,
+        )
+    distributed.barrier("evaluator written")
     return load_evaluator(out)
 
 

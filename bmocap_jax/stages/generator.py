@@ -18,7 +18,7 @@ from bmocap_jax.data import text_tokens
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.generator import steps as gsteps
 from bmocap_jax.generator.inference import Generator
-from bmocap_jax.infra import checkpointing, loop, sharding
+from bmocap_jax.infra import checkpointing, distributed, loop, sharding
 from bmocap_jax.infra.logging import truncate_jsonl, write_run_metadata
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.interop import t2mgpt
@@ -58,6 +58,7 @@ def training_batches(tokens: Path, text_features: Path, cfg: GeneratorConfig):
         block_size=cfg.model.block_size,
         num_codes=cfg.model.num_codes,
         seed=cfg.run.seed,
+        process=distributed.process_slot(),
     )
     return ds, index, meta
 
@@ -217,12 +218,13 @@ def train(
     """
     workdir, tokens, text_features = Path(workdir), Path(tokens), Path(text_features)
     ds, index, meta = training_batches(tokens, text_features, cfg)
-    n_dev = cfg.run.devices or jax.device_count()
-    if cfg.data.batch_size % n_dev:
+    mesh = sharding.training_mesh(cfg.run.devices, cfg.data.batch_size)
+    n_dev = mesh.size
+    if validate is not None and jax.process_count() > 1:
         raise ConfigError(
-            f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices"
+            f"validation (--val-data) runs in one process, this run has {jax.process_count()}: "
+            "train without it and compare checkpoints with `bmocap generator eval`"
         )
-    mesh = sharding.make_mesh(n_dev)
     workdir.mkdir(parents=True, exist_ok=True)
     tokenizer_hash = index["tokenizer_hash"]
     config_dict = {
@@ -260,17 +262,18 @@ def train(
             resumed_from = f"init from {init_from} ({how})"
         start = 0
     state = jax.device_put(state, sharding.replicated(mesh))
-    write_run_metadata(
-        workdir,
-        {
-            **config_dict,
-            "tokens": str(tokens),
-            "text_features": str(text_features),
-            "init_from": None if init_from is None else str(init_from),
-        },
-        cfg.run.seed,
-    )
-    truncate_jsonl(workdir / LOG, start)
+    if distributed.is_primary():
+        write_run_metadata(
+            workdir,
+            {
+                **config_dict,
+                "tokens": str(tokens),
+                "text_features": str(text_features),
+                "init_from": None if init_from is None else str(init_from),
+            },
+            cfg.run.seed,
+        )
+        truncate_jsonl(workdir / LOG, start)
     step_fn = _jitted_step(cfg.model, cfg.optim, cfg.data.pkeep, cfg.run.seed, n_dev)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
     best = evaluate = None

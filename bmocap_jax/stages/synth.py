@@ -44,6 +44,39 @@ def shard_manifest(out: Path, shard: int) -> Path:
     return out / SHARDS_DIR / f"{shard:05d}.json"
 
 
+WORKER_FORM = "I/N, worker I of N with 0 <= I < N (e.g. 0/4)"
+
+
+def check_worker(worker) -> tuple[int, int]:
+    """(i, n) as two ints if 0 <= i < n; else a ConfigError naming --worker."""
+    try:
+        i, n = worker
+        ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (i, n)) and 0 <= i < n
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ConfigError(f"worker (--worker) must be {WORKER_FORM}, got {worker!r}")
+    return int(i), int(n)
+
+
+def default_worker() -> tuple[int, int]:
+    """(process index, process count) of the JAX multi-process runtime: (0, 1) without it."""
+    from bmocap_jax.infra import distributed
+
+    return distributed.process_slot()
+
+
+def worker_shards(num_shards: int, worker: tuple[int, int]) -> list[int]:
+    """The shards worker (i, n) synthesises: i, i + n, i + 2n, ..."""
+    i, n = check_worker(worker)
+    return list(range(i, num_shards, n))
+
+
+def missing_shards(out: Path, num_shards: int) -> list[int]:
+    """Shards without a manifest (not finished)."""
+    return [s for s in range(num_shards) if not shard_manifest(out, s).is_file()]
+
+
 def check_config(cfg: SynthConfig) -> None:
     """Refuse settings that would write a wrong dataset (the flags are checked when parsed; this
     catches --set and library callers)."""
@@ -184,6 +217,8 @@ def synthesize_dataset(
     max_shards: int | None = None,
     strict: bool = False,
     calibrate_knees: bool = False,
+    worker: tuple[int, int] = (0, 1),
+    finalize_only: bool = False,
 ) -> dict:
     """Run (or resume) synthesis from DATA into OUT; returns a summary.
 
@@ -194,10 +229,17 @@ def synthesize_dataset(
     listed under `clips` in OUT/provenance.json; with `strict` they are an error. On resume
     every finished shard is checked (`shard_damage`) and a shard with a missing or damaged file
     is synthesised again.
-    """
-    from tqdm import tqdm
 
+    `worker=(i, n)` synthesises (and checks) only shards i, i + n, i + 2n, ...; a shard's bytes
+    do not depend on the worker. The split files, Mean/Std and summary are written only when
+    every shard is finished; until then the summary lists `missing_shards` and one line on
+    stderr says so. `finalize_only` synthesises nothing: it checks every finished shard (a
+    damaged one counts as missing and is left for a re-run) and finalizes if none is missing.
+    """
     check_config(cfg)
+    worker = check_worker(worker)
+    if finalize_only and worker != (0, 1):
+        raise ConfigError("--finalize-only synthesises nothing; give it without --worker")
     data, out = Path(data), Path(out)
     loaded = layout.load_split(data, cfg.split, features=False, joints=True, min_frames=2)
     report = data_pipelines.clip_report(loaded, data, cfg.split, strict=strict)
@@ -206,9 +248,6 @@ def synthesize_dataset(
     clips = loaded.clips
     if calibrate_knees:
         prior = knee_calibration(prior, clips)
-    coverage = None
-    if cfg.evolution.selection == "coverage":
-        coverage = real_bone_histograms(clips, prior)
     config = {"synth": config_base.to_dict(cfg), "source": str(data), "prior": prior.name,
               "check_mode": prior.check_mode,
               "knee_offset_deg": [round(float(v), 3) for v in np.degrees(prior.knee_offset)],
@@ -225,27 +264,77 @@ def synthesize_dataset(
     if message:
         print(f"synth source: {message}", file=sys.stderr)
     shards = group_shards(len(clips), cfg.shard_clips, cfg.synthesis.group_clips)
-    redone = []
-    finished = [s for s in range(len(shards)) if shard_manifest(out, s).is_file()]
-    for shard in tqdm(finished, desc="verify shards", disable=not progress or not finished):
-        why = shard_damage(out, shard, [clips[i].id for i in shards[shard]])
-        if why is not None:
-            print(f"{out}: shard {shard:05d} is damaged ({why}); synthesising it again",
-                  file=sys.stderr)
-            shard_manifest(out, shard).unlink()
-            redone.append(shard)
+    own = list(range(len(shards))) if finalize_only else worker_shards(len(shards), worker)
+    damaged = _check_finished(out, shards, own, clips, progress, keep=finalize_only)
     if cfg.synthesis.height == "trajectory" and trajectory is None:
         raise ConfigError("synthesis.height=trajectory needs --trajectory (or another height)")
-    recover = _recover_fn(None if trajectory is None else Path(trajectory), cfg.synthesis.height)
-    out.mkdir(parents=True, exist_ok=True)
-    fileio.write_json(
-        previous,
-        {"config": config, "complete": False, "clips": {"source": report},
-         "versions": library_versions()},
+    if not finalize_only:
+        recover = _recover_fn(None if trajectory is None else Path(trajectory),
+                              cfg.synthesis.height)
+        out.mkdir(parents=True, exist_ok=True)
+        fileio.write_json(
+            previous,
+            {"config": config, "complete": False, "clips": {"source": report},
+             "versions": library_versions()},
+        )
+        todo = [s for s in own if not shard_manifest(out, s).is_file()]
+        _synthesize_shards(out, cfg, prior, recover, clips, shards, todo[:max_shards], progress)
+    summary = finalize(
+        out, len(shards), config, len(clips), sum(c.num_frames for c in clips), report,
+        [] if finalize_only else damaged, real_clips=[c.joints for c in clips],
+        damaged_shards=damaged if finalize_only else None,
     )
-    todo = [s for s in range(len(shards)) if not shard_manifest(out, s).is_file()]
-    if max_shards is not None:
-        todo = todo[:max_shards]
+    summary["worker"] = list(worker)
+    if not summary["complete"]:
+        print(missing_line(out, summary["missing_shards"], len(shards)), file=sys.stderr)
+    return summary
+
+
+MISSING_SHOWN = 10  # shard numbers the stderr line names (the summary lists them all)
+
+
+def missing_line(out: Path, missing: list[int], num_shards: int) -> str:
+    """One line: which shards are not finished, and when the dataset gets finalized."""
+    shown = ", ".join(f"{s:05d}" for s in missing[:MISSING_SHOWN])
+    more = ", ..." if len(missing) > MISSING_SHOWN else ""
+    return (
+        f"{out}: {len(missing)} of {num_shards} shards not finished ({shown}{more}); the split "
+        "files, Mean/Std and summary are written when the last worker finishes, or by re-running "
+        "bmocap synth without --worker (or with --finalize-only)"
+    )
+
+
+def _check_finished(out: Path, shards: list[list[int]], numbers: list[int], clips, progress: bool,
+                    keep: bool) -> list[int]:
+    """The finished shards among `numbers` that fail `shard_damage`, each named on stderr. Their
+    manifests are removed (so they are synthesised again) unless `keep`."""
+    from tqdm import tqdm
+
+    finished = [s for s in numbers if shard_manifest(out, s).is_file()]
+    damaged = []
+    for shard in tqdm(finished, desc="verify shards", disable=not progress or not finished):
+        why = shard_damage(out, shard, [clips[i].id for i in shards[shard]])
+        if why is None:
+            continue
+        then = ("re-run without --finalize-only to synthesise it again" if keep
+                else "synthesising it again")
+        print(f"{out}: shard {shard:05d} is damaged ({why}); {then}", file=sys.stderr)
+        if not keep:
+            shard_manifest(out, shard).unlink()
+        damaged.append(shard)
+    return damaged
+
+
+def _synthesize_shards(out: Path, cfg: SynthConfig, prior, recover, clips,
+                       shards: list[list[int]], todo: list[int], progress: bool) -> None:
+    """Synthesise and write the shards `todo` (each seeded by its groups' clips, not by order)."""
+    from tqdm import tqdm
+
+    if not todo:
+        return
+    coverage = None
+    if cfg.evolution.selection == "coverage":
+        coverage = real_bone_histograms(clips, prior)
     key = rng.root_key(cfg.seed)
     for shard in tqdm(todo, desc="synth shards", disable=not progress):
         members = shards[shard]
@@ -259,46 +348,43 @@ def synthesize_dataset(
             clip_indices=np.array(members),
             coverage=coverage,
         )
-        ids = [f"syn_{shard:05d}_{k:04d}" for k in range(result["features"].shape[0])]
-        for k, clip_id in enumerate(ids):
-            layout.write_clip(
-                out, clip_id, joints=result["new_joints"][k], features=result["features"][k]
-            )
-        buf_path = out / PROVENANCE_DIR / f"{shard:05d}.npz"
-        with fileio.atomic_path(buf_path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(
-                    fh,
-                    group=np.array(
-                        [clips[members[result["group_first_clip"][g]]].id for g in result["group"]]
-                    ),
-                    source=np.array(
-                        [clips[members[c]].id if c >= 0 else "" for c in result["source_clip"]]
-                    ),
-                    **{
-                        k: result[k]
-                        for k in ("start_generation", "end_generation", "start_score", "end_score")
-                    },
-                )
-        stats = result["stats"]
-        fileio.write_json(
-            shard_manifest(out, shard),
-            {
-                "shard": shard,
-                "ids": ids,
-                "files": {rel: _file_record(out, rel) for rel in shard_files(shard, ids)},
-                "sources": [clips[i].id for i in members],
-                "source_poses": result["source_poses"].tolist(),
-                "population": result["population"].tolist(),
-                "motions_wanted": result["wanted"].tolist(),
-                "candidates": int(stats.candidates.sum()),
-                "kept": int(stats.kept.sum()),
-                "population_per_generation": stats.total_population.tolist(),
-            },
+        _write_shard(out, shard, [clips[i].id for i in members], result)
+
+
+def _write_shard(out: Path, shard: int, sources: list[str], result: dict) -> None:
+    """A shard's clips, its provenance arrays, and last its manifest."""
+    ids = [f"syn_{shard:05d}_{k:04d}" for k in range(result["features"].shape[0])]
+    for k, clip_id in enumerate(ids):
+        layout.write_clip(
+            out, clip_id, joints=result["new_joints"][k], features=result["features"][k]
         )
-    return finalize(
-        out, len(shards), config, len(clips), sum(c.num_frames for c in clips), report, redone,
-        real_clips=[c.joints for c in clips],
+    buf_path = out / PROVENANCE_DIR / f"{shard:05d}.npz"
+    with fileio.atomic_path(buf_path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(
+                fh,
+                group=np.array([sources[result["group_first_clip"][g]] for g in result["group"]]),
+                source=np.array([sources[c] if c >= 0 else "" for c in result["source_clip"]]),
+                **{
+                    k: result[k]
+                    for k in ("start_generation", "end_generation", "start_score", "end_score")
+                },
+            )
+    stats = result["stats"]
+    fileio.write_json(
+        shard_manifest(out, shard),
+        {
+            "shard": shard,
+            "ids": ids,
+            "files": {rel: _file_record(out, rel) for rel in shard_files(shard, ids)},
+            "sources": sources,
+            "source_poses": result["source_poses"].tolist(),
+            "population": result["population"].tolist(),
+            "motions_wanted": result["wanted"].tolist(),
+            "candidates": int(stats.candidates.sum()),
+            "kept": int(stats.kept.sum()),
+            "population_per_generation": stats.total_population.tolist(),
+        },
     )
 
 
@@ -311,19 +397,24 @@ def finalize(
     report: dict | None = None,
     redone_shards: list[int] | None = None,
     real_clips: list | None = None,
+    damaged_shards: list[int] | None = None,
 ) -> dict:
     """When every shard is complete: split files, Mean/Std and the provenance summary (with
     `report`, the source clips skipped; `redone_shards`, those found damaged and redone;
-    `real_clips`, the source joints, the physics of synthetic vs real under "physics")."""
-    manifests = [shard_manifest(out, s) for s in range(num_shards)]
-    done = [fileio.read_json(m) for m in manifests if m.is_file()]
-    summary = {"shards": num_shards, "complete_shards": len(done), "source_clips": source_clips,
+    `real_clips`, the source joints, the physics of synthetic vs real under "physics").
+    Otherwise nothing is written and `missing_shards` lists the shards without a manifest (and
+    `damaged_shards`, counted as missing). Every file is written atomically, so two workers
+    finalizing at once leave whole files."""
+    missing = sorted(set(missing_shards(out, num_shards)) | set(damaged_shards or ()))
+    summary = {"shards": num_shards, "complete_shards": num_shards - len(missing),
+               "missing_shards": missing, "source_clips": source_clips,
                "source_frames": source_frames, "out": str(out),
                "skipped_source_clips": 0 if report is None else len(report["skipped"]),
                "redone_shards": list(redone_shards or [])}
-    if len(done) < num_shards:
+    if missing:
         summary["complete"] = False
         return summary
+    done = [fileio.read_json(shard_manifest(out, s)) for s in range(num_shards)]
     ids = [i for m in done for i in m["ids"]]
     layout.write_split(out, "all", ids)
     layout.write_split(out, "train", ids)

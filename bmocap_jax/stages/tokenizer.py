@@ -20,7 +20,7 @@ from bmocap_jax.data.sources import FeatureClips
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.humanml3d import LAYOUT
 from bmocap_jax.features.normalization import Normalizer
-from bmocap_jax.infra import checkpointing, loop, sharding
+from bmocap_jax.infra import checkpointing, distributed, loop, sharding
 from bmocap_jax.infra.logging import run_metadata, truncate_jsonl
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.tokenizer import steps
@@ -118,6 +118,7 @@ def _batch_iterator(data: TrainingData, cfg: TokenizerConfig):
         seed=cfg.run.seed,
         mean=np.asarray(data.normalizer.mean),
         std=np.asarray(data.normalizer.std),
+        process=distributed.process_slot(),
     )
     return iter(ds.to_iter_dataset())
 
@@ -228,12 +229,8 @@ def train(
         if message:
             print(f"tokenizer data: {message}", file=sys.stderr)
     workdir.mkdir(parents=True, exist_ok=True)
-    n_dev = cfg.run.devices or jax.device_count()
-    mesh = sharding.make_mesh(n_dev)
-    if cfg.data.batch_size % n_dev:
-        raise ConfigError(
-            f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices"
-        )
+    mesh = sharding.training_mesh(cfg.run.devices, cfg.data.batch_size)
+    n_dev = mesh.size
     model = steps.build_model(cfg.model, cfg.quantizer)
     tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
     repl = sharding.replicated(mesh)
@@ -270,6 +267,7 @@ def train(
     if data_state is not None:
         iterator.set_state(data_state)
     state = jax.device_put(state, repl)
+    normalizer = jax.device_put(normalizer, repl)  # saved with the state, on the same mesh
     run = run_metadata(
         {
             "tokenizer": config_base.to_dict(cfg),
@@ -279,10 +277,11 @@ def train(
         },
         cfg.run.seed,
     )
-    fileio.write_json(
-        workdir / "run.json", {**run, "normalization": normalization, "clips": data.report}
-    )
-    truncate_jsonl(workdir / LOG, start)
+    if distributed.is_primary():
+        fileio.write_json(
+            workdir / "run.json", {**run, "normalization": normalization, "clips": data.report}
+        )
+        truncate_jsonl(workdir / LOG, start)
 
     step_fn = _jitted_step(
         cfg.model, cfg.quantizer, cfg.loss, cfg.optim, cfg.run.steps, cfg.run.seed, n_dev

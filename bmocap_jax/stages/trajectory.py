@@ -24,7 +24,7 @@ from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features import humanml3d as codec
 from bmocap_jax.features.humanml3d import FEATURE_DIM, LAYOUT
 from bmocap_jax.features.normalization import Normalizer, group_averaged_stats
-from bmocap_jax.infra import checkpointing, loop, sharding
+from bmocap_jax.infra import checkpointing, distributed, loop, sharding
 from bmocap_jax.infra.logging import run_metadata, truncate_jsonl
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.synthesis import trajectory as traj
@@ -160,12 +160,8 @@ def train(
     if message:
         print(f"trajectory data: {message}", file=sys.stderr)
     workdir.mkdir(parents=True, exist_ok=True)
-    n_dev = cfg.run.devices or jax.device_count()
-    if cfg.data.batch_size % n_dev:
-        raise ConfigError(
-            f"data.batch_size {cfg.data.batch_size} is not divisible by {n_dev} devices"
-        )
-    mesh = sharding.make_mesh(n_dev)
+    mesh = sharding.training_mesh(cfg.run.devices, cfg.data.batch_size)
+    n_dev = mesh.size
     repl = sharding.replicated(mesh)
     model = traj.build_model(cfg.model)
     tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
@@ -179,6 +175,7 @@ def train(
             batch_size=cfg.data.batch_size,
             seed=cfg.run.seed,
             start_probability=cfg.data.start_probability,
+            process=distributed.process_slot(),
         ).to_iter_dataset()
     )
     start = ckpt.latest_step()
@@ -200,8 +197,9 @@ def train(
     normalizer = jax.device_put(normalizer, repl)
     config_dict = config_base.to_dict(cfg)
     run = run_metadata({"trajectory": config_dict, "data": str(data_root)}, cfg.run.seed)
-    fileio.write_json(workdir / "run.json", {**run, "clips": {"data": report}})
-    truncate_jsonl(workdir / LOG, start)
+    if distributed.is_primary():
+        fileio.write_json(workdir / "run.json", {**run, "clips": {"data": report}})
+        truncate_jsonl(workdir / LOG, start)
 
     step_fn = _jitted_step(cfg.model, cfg.loss, cfg.optim, cfg.run.steps, cfg.run.seed, n_dev)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)

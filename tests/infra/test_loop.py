@@ -49,7 +49,7 @@ class Recorder:
     def step(self, state, batch, *args):
         assert set(batch) == {"x"}
         assert batch["x"].sharding == sharding.batch_sharded(self.mesh)
-        self.calls.append(float(batch["x"][0]))
+        self.calls.append(float(jax.device_get(batch["x"])[0]))  # explicit: the loop guards
         return _sum_step(state, batch, *args)
 
     def save(self, step, state, iterator_state):
@@ -197,6 +197,7 @@ def test_require_finite_raises_data_error_at_the_diverged_step(tmp_path):
 
     mesh = sharding.make_mesh(1)
 
+    @jax.jit  # the loop's steps are jitted (an eager step's constants would be transfers)
     def step(state, batch):
         state = state + 1.0
         return state, {"loss": jnp.where(state >= 3.0, jnp.nan, state)}
@@ -276,3 +277,20 @@ def test_scalar_batch_entries_are_replicated(tmp_path):
     )
     assert seen["x"] == sharding.batch_sharded(mesh) and seen["weight"] == sharding.replicated(mesh)
     assert float(state) == pytest.approx(0.5 * (1.0 + 2.0))
+
+
+def test_steps_run_under_a_transfer_guard(tmp_path):
+    """Inside the loop a step may not move data implicitly: a host array handed to the step
+    (here as a step argument) is refused, the same step with it on device runs."""
+    mesh = sharding.make_mesh(1)
+    common = dict(
+        start=0, end=2, batch_keys=("x",), log_path=tmp_path / "log.jsonl", log_every=1,
+        checkpoint_every=10, save=lambda *a: None, postfix=lambda m: {}, desc="t",
+        progress=False,
+    )
+    with pytest.raises(jax.errors.JaxRuntimeError, match="Disallowed host-to-device"):
+        loop.run_steps(_sum_step, jnp.float32(0.0), CountingIterator(), mesh,
+                       step_args=(np.float32(1.0),), **common)
+    state, last = loop.run_steps(_sum_step, jnp.float32(0.0), CountingIterator(), mesh,
+                                 step_args=(jnp.float32(1.0),), **common)
+    assert float(state) == batch_total(0) + batch_total(1) == last["total"]
