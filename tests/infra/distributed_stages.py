@@ -67,6 +67,7 @@ def train_all(root: Path, work: Path) -> dict:
 def main() -> None:
     if sys.argv[1] == "prepare":
         prepare(Path(sys.argv[2]))
+        print(json.dumps({"prepared": sys.argv[2]}))
         return
     if sys.argv[1] == "single":
         root, work = Path(sys.argv[2]), Path(sys.argv[2]) / "single"
