@@ -384,11 +384,34 @@ def article(word: str) -> str:
     return "an" if word[:1].lower() in "aeiou" else "a"
 
 
+# the Flax modules' compute dtype; params, optimizer state and codebooks stay float32
+COMPUTE_DTYPES = ("float32", "bfloat16")
+# model fields that say how a model computes, not what it is: a resume, a fine-tune or a
+# tokenizer's identity (its hash) does not depend on them
+COMPUTE_FIELDS = ("compute_dtype",)
+
+
+def checked_compute_dtype(name: str) -> str:
+    """`name` if it is one of COMPUTE_DTYPES, else a ConfigError naming model.compute_dtype."""
+    if name not in COMPUTE_DTYPES:
+        raise ConfigError(
+            f"model.compute_dtype must be one of {', '.join(map(repr, COMPUTE_DTYPES))}, "
+            f"got {name!r}"
+        )
+    return name
+
+
+def identity_fields(model: Mapping) -> dict:
+    """A model section without its COMPUTE_FIELDS."""
+    return {k: v for k, v in model.items() if k not in COMPUTE_FIELDS}
+
+
 def check_same_model(
     saved: Mapping, config, where: str, sections: Sequence[str] = ("model",)
 ) -> None:
     """Raise if the config sections that define a model differ between a saved run and `config`
-    (or the saved run is of another kind: an evaluator's, say, where a tokenizer's is asked)."""
+    (or the saved run is of another kind: an evaluator's, say, where a tokenizer's is asked).
+    COMPUTE_FIELDS may differ (a float32 run resumes in bfloat16)."""
     saved_kind, kind = detect_kind(saved), kind_of_config(config)
     if saved_kind is not None and kind is not None and saved_kind != kind:
         raise ConfigError(
@@ -396,7 +419,11 @@ def check_same_model(
             "run; choose another --workdir"
         )
     now = to_dict(config)
-    problems = [d for s in sections for d in diff({s: saved.get(s, {})}, {s: now[s]})]
+    problems = [
+        d
+        for s in sections
+        for d in diff({s: identity_fields(saved.get(s, {}))}, {s: identity_fields(now[s])})
+    ]
     if problems:
         raise ConfigError(
             f"{where}: the saved model config differs from the requested one: "

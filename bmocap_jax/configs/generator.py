@@ -11,6 +11,7 @@ import dataclasses
 
 from bmocap_jax.configs.base import (
     BELOW_ONE,
+    COMPUTE_DTYPES,
     NON_NEGATIVE,
     NON_NEGATIVE_INT,
     POSITIVE_INT,
@@ -35,7 +36,7 @@ PKEEP = Rule(lambda v: v == -1 or 0 <= v <= 1, "a probability in [0, 1], or -1 (
     ),
     num_codes=POSITIVE_INT, embed_dim=POSITIVE_INT, clip_dim=POSITIVE_INT,
     block_size=POSITIVE_INT, num_layers=POSITIVE_INT, n_head=POSITIVE_INT, fc_rate=POSITIVE_INT,
-    dropout=BELOW_ONE,
+    dropout=BELOW_ONE, compute_dtype=one_of(*COMPUTE_DTYPES),
 )
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
@@ -47,6 +48,9 @@ class ModelConfig:
     n_head: int = 16
     fc_rate: int = 4
     dropout: float = 0.1
+    # 'bfloat16': matmuls and activations in bf16; layer-norm statistics, the softmax, the
+    # logits and the loss stay float32 (generator.gpt)
+    compute_dtype: str = "float32"
 
 
 @constraints(

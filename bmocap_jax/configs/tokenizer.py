@@ -20,6 +20,7 @@ import dataclasses
 
 from bmocap_jax.configs.base import (
     BELOW_ONE,
+    COMPUTE_DTYPES,
     NON_EMPTY,
     NON_NEGATIVE,
     NON_NEGATIVE_INT,
@@ -60,6 +61,7 @@ RATIO = Rule(_is_ratio, "REAL:SYNTHETIC with non-negative integers, not both 0 (
     input_dim=POSITIVE_INT, width=POSITIVE_INT, code_dim=POSITIVE_INT, num_codes=POSITIVE_INT,
     down_t=NON_NEGATIVE_INT, stride_t=POSITIVE_INT, depth=POSITIVE_INT,
     dilation_growth=POSITIVE_INT, activation=one_of(*ACTIVATIONS),
+    compute_dtype=one_of(*COMPUTE_DTYPES),
 )
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
@@ -72,6 +74,9 @@ class ModelConfig:
     depth: int = 3
     dilation_growth: int = 3
     activation: str = "relu"
+    # 'bfloat16': convolutions in bf16 (a GPU's fast path); the nearest-code search, the EMA
+    # statistics and the loss stay float32, and so do params and optimizer state
+    compute_dtype: str = "float32"
 
 
 @constraints(

@@ -9,6 +9,7 @@ import dataclasses
 
 from bmocap_jax.configs.base import (
     BELOW_ONE,
+    COMPUTE_DTYPES,
     NON_EMPTY,
     NON_NEGATIVE,
     NON_NEGATIVE_INT,
@@ -34,6 +35,7 @@ BODY_GROUPS = ("ric", "rot6d", "local_velocity", "foot_contact")
     Relation(("width", "heads"), lambda w, h: w % h == 0, "{width} to be a multiple of {heads}"),
     width=POSITIVE_INT, depth=POSITIVE_INT, heads=POSITIVE_INT, mlp_dim=POSITIVE_INT,
     head_hidden=NON_NEGATIVE_INT, dropout=BELOW_ONE, dropped_inputs=each(one_of(*BODY_GROUPS)),
+    compute_dtype=one_of(*COMPUTE_DTYPES),
 )
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
@@ -48,6 +50,9 @@ class ModelConfig:
     # body groups zeroed at the input (ric, rot6d, local_velocity, foot_contact); foot contacts are
     # measured in the world, so they carry the root motion that pelvis-centred inputs lack
     dropped_inputs: tuple[str, ...] = ("foot_contact",)
+    # 'bfloat16': matmuls in bf16; layer-norm statistics, the softmax, the outputs and the loss
+    # stay float32
+    compute_dtype: str = "float32"
 
 
 @constraints(

@@ -1,7 +1,9 @@
 """T2M-GPT's text-to-motion transformer (`Text2Motion_Transformer`) in Flax linen: exactly the
 published architecture, parameter names that mirror the torch state dict, and incremental
-decoding with an explicit key/value cache.
-See docs/interop.md#the-generator-t2m-gpts-transformer-in-flax.
+decoding with an explicit key/value cache. `dtype` is the compute dtype (float32 or bfloat16):
+params are float32 whatever it is; layer-norm statistics, the attention softmax and the logits
+are float32. See docs/interop.md#the-generator-t2m-gpts-transformer-in-flax and
+docs/generator.md#mixed-precision.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from functools import partial
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -77,14 +80,19 @@ def sinusoid_table(block_size: int, embed_dim: int) -> np.ndarray:
     return table.astype(np.float32)
 
 
-def _dense(features: int, name: str | None = None, use_bias: bool = True) -> nn.Dense:
+def _dense(
+    features: int, name: str | None = None, use_bias: bool = True, dtype: Any = jnp.float32
+) -> nn.Dense:
     return nn.Dense(
-        features, use_bias=use_bias, kernel_init=_init, bias_init=nn.initializers.zeros, name=name
+        features, use_bias=use_bias, kernel_init=_init, bias_init=nn.initializers.zeros,
+        dtype=dtype, param_dtype=jnp.float32, name=name,
     )
 
 
-def _layer_norm(name: str | None = None) -> nn.LayerNorm:
-    return nn.LayerNorm(epsilon=LN_EPS, use_fast_variance=False, name=name)
+def _layer_norm(name: str | None = None, dtype: Any = jnp.float32) -> nn.LayerNorm:
+    """torch's LayerNorm; Flax computes its statistics in float32 whatever `dtype` is."""
+    return nn.LayerNorm(epsilon=LN_EPS, use_fast_variance=False, dtype=dtype,
+                        param_dtype=jnp.float32, name=name)
 
 
 class CausalSelfAttention(nn.Module):
@@ -93,18 +101,20 @@ class CausalSelfAttention(nn.Module):
     embed_dim: int
     n_head: int
     dropout: float = 0.1
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: Array, deterministic: bool = True, cache=None, position=None):
         """x (B, T, E) -> (y (B, T, E), cache). With a cache (k, v) each (B, block, H, D), x is the
-        single position `position` and the cache comes back with it written in."""
+        single position `position` and the cache comes back with it written in. The softmax is
+        float32; the weights go back to the values' dtype for the weighted sum."""
         b, t, e = x.shape
         h = self.n_head
         d = e // h
         split = lambda y: y.reshape(b, t, h, d)  # noqa: E731
-        q = split(_dense(e, "query")(x))
-        k = split(_dense(e, "key")(x))
-        v = split(_dense(e, "value")(x))
+        q = split(_dense(e, "query", dtype=self.dtype)(x))
+        k = split(_dense(e, "key", dtype=self.dtype)(x))
+        v = split(_dense(e, "value", dtype=self.dtype)(x))
         if cache is None:
             keys, values = k, v
             mask = jnp.tril(jnp.ones((t, t), bool))
@@ -117,12 +127,15 @@ class CausalSelfAttention(nn.Module):
             )
             cache = (keys, values)
             mask = (jnp.arange(keys.shape[1]) <= position)[None, :]
-        att = jnp.einsum("bqhd,bkhd->bhqk", q, keys) * (1.0 / math.sqrt(d))
-        att = jnp.where(mask[None, None], att, -jnp.inf)
-        att = jax.nn.softmax(att, axis=-1)
+        # the attention logits come out of the matmul in float32, whatever q and k are
+        att = jnp.einsum("bqhd,bkhd->bhqk", q, keys, preferred_element_type=jnp.float32)
+        att = jnp.where(mask[None, None], att * (1.0 / math.sqrt(d)), -jnp.inf)
+        att = jax.nn.softmax(att, axis=-1).astype(values.dtype)
         att = nn.Dropout(self.dropout)(att, deterministic=deterministic)
         y = jnp.einsum("bhqk,bkhd->bqhd", att, values).reshape(b, t, e)
-        y = nn.Dropout(self.dropout)(_dense(e, "proj")(y), deterministic=deterministic)
+        y = nn.Dropout(self.dropout)(
+            _dense(e, "proj", dtype=self.dtype)(y), deterministic=deterministic
+        )
         return y, cache
 
 
@@ -133,14 +146,18 @@ class Block(nn.Module):
     n_head: int
     fc_rate: int = 4
     dropout: float = 0.1
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: Array, deterministic: bool = True, cache=None, position=None):
-        a, cache = CausalSelfAttention(self.embed_dim, self.n_head, self.dropout, name="attn")(
-            _layer_norm("ln1")(x), deterministic, cache, position)
+        a, cache = CausalSelfAttention(
+            self.embed_dim, self.n_head, self.dropout, self.dtype, name="attn"
+        )(_layer_norm("ln1", self.dtype)(x), deterministic, cache, position)
         x = x + a
-        m = _dense(self.fc_rate * self.embed_dim, "mlp_0")(_layer_norm("ln2")(x))
-        m = _dense(self.embed_dim, "mlp_2")(
+        m = _dense(self.fc_rate * self.embed_dim, "mlp_0", dtype=self.dtype)(
+            _layer_norm("ln2", self.dtype)(x)
+        )
+        m = _dense(self.embed_dim, "mlp_2", dtype=self.dtype)(
             nn.gelu(m, approximate=False)
         )  # torch nn.GELU(): exact erf
         x = x + nn.Dropout(self.dropout)(m, deterministic=deterministic)
@@ -150,7 +167,8 @@ class Block(nn.Module):
 def _blocks(module: nn.Module, n: int) -> list[Block]:
     """Blocks assigned in setup as `self.blocks`: Flax names them blocks_0, blocks_1, ..."""
     return [
-        Block(module.embed_dim, module.n_head, module.fc_rate, module.dropout) for _ in range(n)
+        Block(module.embed_dim, module.n_head, module.fc_rate, module.dropout, module.dtype)
+        for _ in range(n)
     ]
 
 
@@ -163,10 +181,12 @@ class CrossCondTransBase(nn.Module):
     n_head: int
     fc_rate: int
     dropout: float
+    dtype: Any = jnp.float32
 
     def setup(self):
-        self.tok_emb = nn.Embed(self.num_codes + 2, self.embed_dim, embedding_init=_init)
-        self.cond_emb = _dense(self.embed_dim)
+        self.tok_emb = nn.Embed(self.num_codes + 2, self.embed_dim, embedding_init=_init,
+                                dtype=self.dtype, param_dtype=jnp.float32)
+        self.cond_emb = _dense(self.embed_dim, dtype=self.dtype)
         self.blocks = _blocks(self, self.num_layers)
 
     def __call__(self, clip: Array, idx: Array, deterministic: bool = True) -> Array:
@@ -201,11 +221,12 @@ class CrossCondTransHead(nn.Module):
     n_head: int
     fc_rate: int
     dropout: float
+    dtype: Any = jnp.float32
 
     def setup(self):
         self.blocks = _blocks(self, self.num_layers)
-        self.ln_f = _layer_norm()
-        self.head = _dense(self.num_codes + 1, use_bias=False)
+        self.ln_f = _layer_norm(dtype=self.dtype)
+        self.head = _dense(self.num_codes + 1, use_bias=False, dtype=self.dtype)
 
     def __call__(self, x: Array, deterministic: bool = True) -> Array:
         for block in self.blocks:
@@ -224,7 +245,8 @@ class Text2MotionTransformer(nn.Module):
     """(clip (B, clip_dim), codes (B, L), L <= block_size - 1) -> logits (B, L + 1, K + 1).
 
     Logit position j predicts token j: position 0 (the text slot) predicts the first code.
-    Dropout needs a 'dropout' PRNG stream when `deterministic=False`.
+    Dropout needs a 'dropout' PRNG stream when `deterministic=False`. Logits are float32
+    whatever the compute `dtype`.
     """
 
     num_codes: int = 512
@@ -235,6 +257,7 @@ class Text2MotionTransformer(nn.Module):
     n_head: int = 16
     fc_rate: int = 4
     dropout: float = 0.1
+    dtype: Any = jnp.float32  # compute dtype; params stay float32
 
     def setup(self):
         self.trans_base = CrossCondTransBase(
@@ -246,9 +269,11 @@ class Text2MotionTransformer(nn.Module):
             self.n_head,
             self.fc_rate,
             self.dropout,
+            self.dtype,
         )
         self.trans_head = CrossCondTransHead(
-            self.num_codes, self.embed_dim, self.num_layers, self.n_head, self.fc_rate, self.dropout
+            self.num_codes, self.embed_dim, self.num_layers, self.n_head, self.fc_rate,
+            self.dropout, self.dtype,
         )
 
     def __call__(self, clip: Array, idx: Array, deterministic: bool = True) -> Array:
@@ -256,17 +281,19 @@ class Text2MotionTransformer(nn.Module):
             raise ValueError(
                 f"at most block_size - 1 = {self.block_size - 1} tokens, got {idx.shape[1]}"
             )
-        return self.trans_head(self.trans_base(clip, idx, deterministic), deterministic)
+        out = self.trans_head(self.trans_base(clip, idx, deterministic), deterministic)
+        return out.astype(jnp.float32)
 
     def step(self, token: Array, clip: Array, position: Array, cache: dict):
         """Logits (B, K + 1) at `position`, given the previous token (ignored at position 0)."""
         x, base = self.trans_base.step(token, clip, position, cache["trans_base"])
         logits, head = self.trans_head.step(x, position, cache["trans_head"])
-        return logits[:, 0], {"trans_base": base, "trans_head": head}
+        return logits[:, 0].astype(jnp.float32), {"trans_base": base, "trans_head": head}
 
 
-def build_model(cfg: GPTConfig) -> Text2MotionTransformer:
-    return Text2MotionTransformer(**dataclasses.asdict(cfg.validate()))
+def build_model(cfg: GPTConfig, dtype: Any = jnp.float32) -> Text2MotionTransformer:
+    """The transformer of `cfg`, computing in `dtype` (float32 params either way)."""
+    return Text2MotionTransformer(**dataclasses.asdict(cfg.validate()), dtype=dtype)
 
 
 def init_cache(model: Text2MotionTransformer, batch: int, dtype=jnp.float32) -> dict:

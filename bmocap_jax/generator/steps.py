@@ -15,6 +15,7 @@ import numpy as np
 import optax
 
 from bmocap_jax import rng
+from bmocap_jax.configs.base import checked_compute_dtype
 from bmocap_jax.configs.generator import ModelConfig, OptimConfig
 from bmocap_jax.generator import gpt
 from bmocap_jax.infra import schedules
@@ -25,11 +26,16 @@ TOKEN_ROW_RULES = ("keep", "reinit")
 
 
 def gpt_config(cfg: ModelConfig) -> gpt.GPTConfig:
-    return gpt.GPTConfig(**dataclasses.asdict(cfg))
+    """The transformer's sizes (the compute dtype is not one: see `build_model`)."""
+    fields = dataclasses.asdict(cfg)
+    fields.pop("compute_dtype")
+    return gpt.GPTConfig(**fields)
 
 
 def build_model(cfg: ModelConfig) -> gpt.Text2MotionTransformer:
-    return gpt.build_model(gpt_config(cfg))
+    """The transformer of `cfg`, computing in `cfg.compute_dtype` (params stay float32)."""
+    dtype = jnp.dtype(checked_compute_dtype(cfg.compute_dtype))
+    return gpt.build_model(gpt_config(cfg), dtype)
 
 
 def learning_rate_schedule(cfg: OptimConfig):

@@ -437,12 +437,13 @@ def evaluate(
 
 
 def tokenizer_hash(tokenizer: Tokenizer) -> str:
-    """The tokenizer's identity for token folders: its model + quantizer config and codebook
+    """The tokenizer's identity for token folders: its model + quantizer config (not how it
+    computes: `configs.base.COMPUTE_FIELDS`) and codebook
     (`data.text_tokens.tokenizer_fingerprint`)."""
     from bmocap_jax.data import text_tokens
 
     return text_tokens.tokenizer_fingerprint(
-        config_base.to_dict(tokenizer.config.model),
+        config_base.identity_fields(config_base.to_dict(tokenizer.config.model)),
         config_base.to_dict(tokenizer.config.quantizer),
         np.asarray(tokenizer.variables["codebook"]["quantizer"]["codewords"]),
     )

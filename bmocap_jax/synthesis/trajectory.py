@@ -9,12 +9,14 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from functools import partial
+from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bmocap_jax.configs.base import checked_compute_dtype
 from bmocap_jax.configs.trajectory import ModelConfig, TrajectoryConfig
 from bmocap_jax.data.sources import bucket_length
 from bmocap_jax.errors import DataError
@@ -100,18 +102,22 @@ class EncoderBlock(nn.Module):
     heads: int
     mlp_dim: int
     dropout: float = 0.0
+    # compute dtype: params, LayerNorm statistics and the softmax are float32 whatever it is
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: Array, attn_mask: Array | None, train: bool) -> Array:
-        h = nn.LayerNorm(name="ln_attn")(x)
+        kw = dict(dtype=self.dtype, param_dtype=jnp.float32)
+        h = nn.LayerNorm(name="ln_attn", **kw)(x)
         h = nn.MultiHeadDotProductAttention(
-            num_heads=self.heads, qkv_features=self.width, dropout_rate=self.dropout, name="attn"
+            num_heads=self.heads, qkv_features=self.width, dropout_rate=self.dropout,
+            force_fp32_for_softmax=True, name="attn", **kw,
         )(h, mask=attn_mask, deterministic=not train)
         x = x + nn.Dropout(self.dropout)(h, deterministic=not train)
-        h = nn.LayerNorm(name="ln_mlp")(x)
-        h = nn.Dense(self.mlp_dim, name="mlp_in")(h)
+        h = nn.LayerNorm(name="ln_mlp", **kw)(x)
+        h = nn.Dense(self.mlp_dim, name="mlp_in", **kw)(h)
         h = nn.gelu(h)
-        h = nn.Dense(self.width, name="mlp_out")(h)
+        h = nn.Dense(self.width, name="mlp_out", **kw)(h)
         return x + nn.Dropout(self.dropout)(h, deterministic=not train)
 
 
@@ -122,7 +128,8 @@ class TrajectoryTransformer(nn.Module):
     do not depend on its padding, and padded outputs are 0. `causal=True` limits attention to
     past rows. The head is LayerNorm -> Dense(head_hidden) -> GELU -> Dense(4) (Dense(4) alone
     when head_hidden is 0); its last layer starts at zero, so an untrained model predicts the
-    training mean of every root feature.
+    training mean of every root feature. `dtype` is the compute dtype (float32 or bfloat16);
+    params and the output are float32.
     """
 
     width: int = 256
@@ -132,27 +139,29 @@ class TrajectoryTransformer(nn.Module):
     head_hidden: int = 128
     dropout: float = 0.1
     causal: bool = False
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, body: Array, mask: Array | None = None, train: bool = False) -> Array:
         b, t, _ = body.shape
+        kw = dict(dtype=self.dtype, param_dtype=jnp.float32)
         valid = jnp.ones((b, t), bool) if mask is None else mask.astype(bool)
         x = jnp.where(valid[..., None], body, 0.0)
-        x = nn.Dense(self.width, name="input_proj")(x)
-        x = x + sinusoidal_encoding(t, self.width)[None]
+        x = nn.Dense(self.width, name="input_proj", **kw)(x)
+        x = x + sinusoidal_encoding(t, self.width)[None].astype(x.dtype)
         x = nn.Dropout(self.dropout)(x, deterministic=not train)
         attn_mask = valid[:, None, None, :]  # (B, 1, query 1, key T)
         if self.causal:
             attn_mask = attn_mask & nn.make_causal_mask(jnp.ones((b, t), bool), dtype=bool)
         for i in range(self.depth):
-            x = EncoderBlock(self.width, self.heads, self.mlp_dim, self.dropout, name=f"block_{i}")(
-                x, attn_mask, train
-            )
-        x = nn.LayerNorm(name="ln_out")(x)
+            x = EncoderBlock(
+                self.width, self.heads, self.mlp_dim, self.dropout, self.dtype, name=f"block_{i}"
+            )(x, attn_mask, train)
+        x = nn.LayerNorm(name="ln_out", **kw)(x)
         if self.head_hidden:
-            x = nn.gelu(nn.Dense(self.head_hidden, name="head_hidden")(x))
-        out = nn.Dense(ROOT_DIM, kernel_init=nn.initializers.zeros, name="head_out")(x)
-        return jnp.where(valid[..., None], out, 0.0)
+            x = nn.gelu(nn.Dense(self.head_hidden, name="head_hidden", **kw)(x))
+        out = nn.Dense(ROOT_DIM, kernel_init=nn.initializers.zeros, name="head_out", **kw)(x)
+        return jnp.where(valid[..., None], out.astype(jnp.float32), 0.0)
 
 
 @partial(jax.jit, static_argnames=("model", "relative_velocity", "dropped"))
@@ -295,6 +304,7 @@ def trajectory_errors(pred_features: Array, true_features: Array, mask: Array) -
 
 
 def build_model(cfg: ModelConfig) -> TrajectoryTransformer:
+    """The transformer of `cfg`, computing in `cfg.compute_dtype` (params stay float32)."""
     return TrajectoryTransformer(
         width=cfg.width,
         depth=cfg.depth,
@@ -303,6 +313,7 @@ def build_model(cfg: ModelConfig) -> TrajectoryTransformer:
         head_hidden=cfg.head_hidden,
         dropout=cfg.dropout,
         causal=cfg.causal,
+        dtype=jnp.dtype(checked_compute_dtype(cfg.compute_dtype)),
     )
 
 

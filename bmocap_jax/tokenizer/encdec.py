@@ -4,6 +4,9 @@ Module and parameter names follow the PyTorch state dict (`model_0`, `model_2`, 
 converted weights map one to one (see `bmocap_jax.interop.t2mgpt`). Both residual stacks run
 their dilations in reverse order (9, 3, 1 for depth 3, growth 3), encoder included.
 
+Precision: `dtype` is the compute dtype of every convolution (inputs, kernels and biases are
+cast to it; the parameters themselves are float32); None computes in the input's dtype.
+
 Masks: every convolution input is multiplied by the validity mask of its time resolution, so a
 padded clip gives, at its valid positions, exactly what the clip alone gives (the convolutions'
 zero padding at the clip's end is reproduced by the zeros of the mask).
@@ -12,6 +15,8 @@ zero padding at the clip's end is reproduced by the zeros of the mask).
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -34,7 +39,8 @@ class Conv1d(nn.Module):
     """torch.nn.Conv1d semantics on (B, T, C): symmetric zero padding, stride, dilation.
 
     The kernel is (k, in, out) like flax.linen.Conv (torch's (out, in, k) transposed), and the
-    initialisation is torch's default (uniform with bound 1 / sqrt(fan_in)).
+    initialisation is torch's default (uniform with bound 1 / sqrt(fan_in)). Parameters are
+    float32; the convolution runs in `dtype` (None: the input's dtype).
     """
 
     features: int
@@ -42,9 +48,12 @@ class Conv1d(nn.Module):
     stride: int = 1
     padding: int = 0
     dilation: int = 1
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
+        if self.dtype is not None:
+            x = x.astype(self.dtype)
         in_features = x.shape[-1]
         fan_in = in_features * self.kernel_size
         bound = 1.0 / float(fan_in) ** 0.5
@@ -68,14 +77,14 @@ class ResConv1DBlock(nn.Module):
     width: int
     dilation: int
     activation: str = "relu"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Array, mask: Array | None = None) -> Array:
         act = ACTIVATIONS[self.activation]
-        h = Conv1d(self.width, 3, padding=self.dilation, dilation=self.dilation, name="conv1")(
-            _masked(act(x), mask)
-        )
-        h = Conv1d(self.width, 1, name="conv2")(act(h))
+        h = Conv1d(self.width, 3, padding=self.dilation, dilation=self.dilation,
+                   dtype=self.dtype, name="conv1")(_masked(act(x), mask))
+        h = Conv1d(self.width, 1, dtype=self.dtype, name="conv2")(act(h))
         return x + h
 
 
@@ -86,12 +95,15 @@ class Resnet1D(nn.Module):
     depth: int = 3
     growth: int = 3
     activation: str = "relu"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Array, mask: Array | None = None) -> Array:
         dilations = [self.growth**i for i in range(self.depth)][::-1]
         for i, d in enumerate(dilations):
-            x = ResConv1DBlock(self.width, d, self.activation, name=f"model_{i}")(x, mask)
+            x = ResConv1DBlock(self.width, d, self.activation, self.dtype, name=f"model_{i}")(
+                x, mask
+            )
         return x
 
 
@@ -114,20 +126,23 @@ class Encoder(nn.Module):
     depth: int = 3
     growth: int = 3
     activation: str = "relu"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Array, mask: Array | None = None) -> Array:
         filter_t, pad_t = self.stride_t * 2, self.stride_t // 2
-        x = nn.relu(Conv1d(self.width, 3, padding=1, name="model_0")(_masked(x, mask)))
+        conv = partial(Conv1d, dtype=self.dtype)
+        x = nn.relu(conv(self.width, 3, padding=1, name="model_0")(_masked(x, mask)))
         for i in range(self.down_t):
-            x = Conv1d(
+            x = conv(
                 self.width, filter_t, stride=self.stride_t, padding=pad_t, name=f"model_{2 + i}_0"
             )(_masked(x, mask))
             mask = downsample_mask(mask, self.stride_t)
             x = Resnet1D(
-                self.width, self.depth, self.growth, self.activation, name=f"model_{2 + i}_1"
+                self.width, self.depth, self.growth, self.activation, self.dtype,
+                name=f"model_{2 + i}_1",
             )(x, mask)
-        return Conv1d(self.code_dim, 3, padding=1, name=f"model_{2 + self.down_t}")(
+        return conv(self.code_dim, 3, padding=1, name=f"model_{2 + self.down_t}")(
             _masked(x, mask)
         )
 
@@ -142,20 +157,23 @@ class Decoder(nn.Module):
     depth: int = 3
     growth: int = 3
     activation: str = "relu"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, z: Array, mask: Array | None = None) -> Array:
-        x = nn.relu(Conv1d(self.width, 3, padding=1, name="model_0")(_masked(z, mask)))
+        conv = partial(Conv1d, dtype=self.dtype)
+        x = nn.relu(conv(self.width, 3, padding=1, name="model_0")(_masked(z, mask)))
         for i in range(self.down_t):
             x = Resnet1D(
-                self.width, self.depth, self.growth, self.activation, name=f"model_{2 + i}_0"
+                self.width, self.depth, self.growth, self.activation, self.dtype,
+                name=f"model_{2 + i}_0",
             )(x, mask)
             x = jnp.repeat(x, self.stride_t, axis=1)  # nearest-neighbour upsampling
             mask = upsample_mask(mask, self.stride_t)
-            x = Conv1d(self.width, 3, padding=1, name=f"model_{2 + i}_2")(_masked(x, mask))
+            x = conv(self.width, 3, padding=1, name=f"model_{2 + i}_2")(_masked(x, mask))
         x = nn.relu(
-            Conv1d(self.width, 3, padding=1, name=f"model_{2 + self.down_t}")(_masked(x, mask))
+            conv(self.width, 3, padding=1, name=f"model_{2 + self.down_t}")(_masked(x, mask))
         )
-        return Conv1d(self.output_dim, 3, padding=1, name=f"model_{4 + self.down_t}")(
+        return conv(self.output_dim, 3, padding=1, name=f"model_{4 + self.down_t}")(
             _masked(x, mask)
         )

@@ -1,9 +1,13 @@
 """The VQ-VAE: encoder -> EMA quantizer -> decoder, T2M-GPT's architecture in (B, T, C) layout.
 Variables 'params' and 'codebook'; a training call needs mutable=['codebook'] and a 'quantizer'
-PRNG stream. See docs/tokenizer.md#the-model.
+PRNG stream. `dtype` is the encoder's and decoder's compute dtype (float32 or bfloat16); params
+and the codebook are float32, the quantizer works in float32 and reconstructions come back as
+float32. See docs/tokenizer.md#the-model and docs/tokenizer.md#mixed-precision.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -31,6 +35,7 @@ class VQVAE(nn.Module):
     reset_source: str = "batch"
     reset_stats: bool = False
     chunk_size: int = 4096
+    dtype: Any = jnp.float32  # compute dtype of the encoder and decoder
 
     @property
     def downsampling(self) -> int:
@@ -38,7 +43,7 @@ class VQVAE(nn.Module):
 
     def setup(self):
         common = dict(down_t=self.down_t, stride_t=self.stride_t, depth=self.depth,
-                      growth=self.dilation_growth, activation=self.activation)
+                      growth=self.dilation_growth, activation=self.activation, dtype=self.dtype)
         self.encoder = Encoder(width=self.width, code_dim=self.code_dim, **common)
         self.decoder = Decoder(output_dim=self.input_dim, width=self.width, **common)
         self.quantizer = EMAQuantizer(
@@ -72,7 +77,7 @@ class VQVAE(nn.Module):
         )
         q, aux = self.quantizer(z, code_mask, train=train, step=step,
                                 latent_weights=latent_weights)
-        return self.decoder(q, code_mask), aux
+        return self.decoder(q, code_mask).astype(jnp.float32), aux
 
     def encode(self, x: Array, mask: Array | None = None) -> Array:
         """(B, T, D) -> (B, T / downsampling) int32 codes (padded positions are meaningless)."""
@@ -80,4 +85,4 @@ class VQVAE(nn.Module):
 
     def decode(self, codes: Array, mask: Array | None = None) -> Array:
         """(B, L) codes -> (B, L * downsampling, D); `mask` (B, L) marks valid tokens."""
-        return self.decoder(self.quantizer.lookup(codes), mask)
+        return self.decoder(self.quantizer.lookup(codes), mask).astype(jnp.float32)

@@ -88,8 +88,9 @@ class EMAQuantizer(nn.Module):
         return jnp.take(self.codewords.value, idx, axis=0)
 
     def quantize(self, z: Array) -> Array:
-        """(..., D) latents -> (...,) int32 code indices (no state change)."""
-        flat = z.reshape(-1, z.shape[-1])
+        """(..., D) latents -> (...,) int32 code indices (no state change); the search is
+        float32 whatever the latents' dtype."""
+        flat = z.reshape(-1, z.shape[-1]).astype(jnp.float32)
         idx, _ = nearest_code(flat, self.codewords.value, self.chunk_size)
         return idx.reshape(z.shape[:-1])
 
@@ -105,7 +106,8 @@ class EMAQuantizer(nn.Module):
 
         `latent_weights` (B, T') scale each latent's share of the commitment loss and of the EMA
         statistics (and a weight of 0 keeps a latent out of the reset candidates); the code-use
-        metrics always count every valid latent once."""
+        metrics always count every valid latent once. The search, the losses and the EMA
+        statistics are float32 whatever z's dtype; the quantised output has z's dtype."""
         flat = z.reshape(-1, z.shape[-1]).astype(jnp.float32)
         valid = (
             jnp.ones((flat.shape[0],), flat.dtype)

@@ -14,7 +14,13 @@ import jax.numpy as jnp
 import optax
 
 from bmocap_jax import rng
-from bmocap_jax.configs.tokenizer import LossConfig, ModelConfig, OptimConfig, QuantizerConfig
+from bmocap_jax.configs.base import checked_compute_dtype
+from bmocap_jax.configs.tokenizer import (
+    LossConfig,
+    ModelConfig,
+    OptimConfig,
+    QuantizerConfig,
+)
 from bmocap_jax.infra import schedules
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.tokenizer.losses import source_weights, vq_loss
@@ -24,7 +30,11 @@ Array = jax.Array
 
 
 def build_model(model: ModelConfig, quantizer: QuantizerConfig) -> VQVAE:
-    return VQVAE(**dataclasses.asdict(model), **dataclasses.asdict(quantizer))
+    """The VQ-VAE of these configs; `model.compute_dtype` becomes the module's `dtype`."""
+    fields = dataclasses.asdict(model)
+    name = fields.pop("compute_dtype")
+    dtype = jnp.dtype(checked_compute_dtype(name))
+    return VQVAE(**fields, **dataclasses.asdict(quantizer), dtype=dtype)
 
 
 def learning_rate_schedule(cfg: OptimConfig, total_steps: int):
