@@ -80,10 +80,20 @@ def sinusoid_table(block_size: int, embed_dim: int) -> np.ndarray:
     return table.astype(np.float32)
 
 
+class _FlatDense(nn.Dense):
+    """nn.Dense (same parameters) as one 2-D matmul over all leading axes: XLA:CPU computes the
+    kernel's gradient much faster as a plain (in, N) x (N, out) product than with the batch and
+    time axes both contracted (benchmarks/bench_generator.py)."""
+
+    def __call__(self, x: Array) -> Array:
+        y = super().__call__(x.reshape(-1, x.shape[-1]))
+        return y.reshape(*x.shape[:-1], y.shape[-1])
+
+
 def _dense(
     features: int, name: str | None = None, use_bias: bool = True, dtype: Any = jnp.float32
 ) -> nn.Dense:
-    return nn.Dense(
+    return _FlatDense(
         features, use_bias=use_bias, kernel_init=_init, bias_init=nn.initializers.zeros,
         dtype=dtype, param_dtype=jnp.float32, name=name,
     )
