@@ -77,6 +77,53 @@ def bvh_samples(shared_data: Path) -> Path:
     return path
 
 
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """The folder `build(folder)` makes, built once per test run and shared by the pytest-xdist
+    workers: the first to ask builds it under a file lock (into a temporary folder, then
+    renamed), the others wait for it and reuse it."""
+    import filelock
+
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the run's folder, common to its workers
+    folder = base / f"shared-{name}"
+    with filelock.FileLock(str(folder) + ".lock"):
+        if not folder.is_dir():
+            partial = base / f"shared-{name}.partial"
+            if partial.exists():
+                import shutil
+
+                shutil.rmtree(partial)
+            partial.mkdir()
+            build(partial)
+            partial.rename(folder)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def captioned_data(tmp_path_factory) -> Path:
+    """The tiny captioned dataset of tests/evaluation/captioned.py: 6 families; train 8 clips
+    per family (48), test 6 per family (36 = one batch of 32). Built once per run."""
+    from tests.evaluation.captioned import write_dataset
+
+    return built_once(tmp_path_factory, "captioned",
+                      lambda folder: write_dataset(folder, {"train": 8, "test": 6}))
+
+
+@pytest.fixture(scope="session")
+def trained_workdir(tmp_path_factory, captioned_data) -> Path:
+    """An evaluator workdir trained on `captioned_data` with its TINY_CONFIG, seed 0 (built once
+    per run: tests/evaluation and tests/stages share it)."""
+    from bmocap_jax.stages.evaluator import train_evaluator
+    from tests.evaluation.captioned import TINY_CONFIG
+
+    return built_once(
+        tmp_path_factory, "evaluator_run",
+        lambda folder: train_evaluator(captioned_data, folder, TINY_CONFIG, seed=0,
+                                       progress=False),
+    )
+
+
 @pytest.fixture
 def key():
     """A fresh typed PRNG key per test."""

@@ -22,19 +22,6 @@ from bmocap_jax.stages import evaluator as stage
 from tests.evaluation.captioned import TINY_CONFIG, write_dataset
 
 
-@pytest.fixture(scope="module")
-def captioned_data(tmp_path_factory) -> Path:
-    """6 families; train 8 clips per family (48), test 6 per family (36 = one batch of 32)."""
-    return write_dataset(tmp_path_factory.mktemp("captioned"), {"train": 8, "test": 6})
-
-
-@pytest.fixture(scope="module")
-def trained_workdir(tmp_path_factory, captioned_data) -> Path:
-    workdir = tmp_path_factory.mktemp("evaluator_run")
-    stage.train_evaluator(captioned_data, workdir, TINY_CONFIG, seed=0, progress=False)
-    return workdir
-
-
 def _short(**changes):
     fields = dict(movement_steps=3, steps=4, save_every=100, eval_every=100, log_every=1)
     return dataclasses.replace(TINY_CONFIG, **{**fields, **changes})
