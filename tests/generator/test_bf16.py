@@ -8,7 +8,6 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 from flax.traverse_util import flatten_dict
 
@@ -17,18 +16,11 @@ from bmocap_jax.configs import tokenizer as tc
 from bmocap_jax.configs import trajectory as trc
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.generator import gpt, steps
+from tests.bf16_checks import BF16, F32, assert_step_close, float_dtypes
 from tests.generator.test_steps import TINY, _batch
 
-F32, BF16 = jnp.dtype("float32"), jnp.dtype("bfloat16")
-# One step from the same params, batch, corruption and dropout keys (measured: loss within
-# 1e-4 relative, gradient norm within 2e-4); the bounds leave room for other shapes and seeds.
-LOSS_RTOL = 1e-2
-GRAD_NORM_RTOL = 5e-2
 BF16_TINY = dataclasses.replace(TINY, compute_dtype="bfloat16")
 
-
-def _dtypes(tree) -> set:
-    return {a.dtype for a in jax.tree.leaves(tree) if jnp.issubdtype(a.dtype, jnp.floating)}
 
 
 def test_the_compute_dtype_is_not_part_of_a_models_identity():
@@ -55,7 +47,7 @@ def test_params_and_optimizer_state_stay_float32_and_sizes_ignore_the_dtype():
     assert steps.gpt_config(BF16_TINY) == steps.gpt_config(TINY)  # sizes only
     tx = steps.make_optimizer(gc.OptimConfig())
     state = jax.eval_shape(lambda: steps.init_state(model, tx, 0))
-    assert _dtypes(state.params) == {F32} and _dtypes(state.opt_state) == {F32}
+    assert float_dtypes(state.params) == {F32} and float_dtypes(state.opt_state) == {F32}
     shape = partial(jax.tree.map, lambda a: a.shape)
     assert shape(state.params) == shape(gpt.param_shapes(steps.build_model(TINY)))
 
@@ -108,12 +100,7 @@ def test_a_bf16_train_step_is_close_to_the_float32_step():
         step = jax.jit(partial(steps.train_step, model=steps.build_model(cfg), tx=tx, seed=0,
                                pkeep=0.5))
         out[cfg.compute_dtype] = jax.device_get(step(state, batch))
-    (_, m32), (n16, m16) = out["float32"], out["bfloat16"]
-    assert float(m16["loss"]) == pytest.approx(float(m32["loss"]), rel=LOSS_RTOL)
-    assert np.isfinite(float(m16["grad_norm"])) and float(m16["grad_norm"]) > 0
-    assert float(m16["grad_norm"]) == pytest.approx(float(m32["grad_norm"]), rel=GRAD_NORM_RTOL)
-    assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(n16.params))
-    assert _dtypes(n16.params) == {F32} and _dtypes(n16.opt_state) == {F32}
+    assert_step_close(out)
 
 
 def test_an_unknown_compute_dtype_is_refused():

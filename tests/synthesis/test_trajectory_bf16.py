@@ -8,7 +8,6 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 from flax.traverse_util import flatten_dict
 
@@ -17,19 +16,12 @@ from bmocap_jax.errors import ConfigError
 from bmocap_jax.features.normalization import Normalizer
 from bmocap_jax.synthesis import trajectory as traj
 from bmocap_jax.synthesis import trajectory_steps as tsteps
+from tests.bf16_checks import BF16, F32, assert_step_close, float_dtypes
 
-F32, BF16 = jnp.dtype("float32"), jnp.dtype("bfloat16")
 TINY = dataclasses.replace(tc.CPU_SMALL.model, width=16, depth=1, heads=2, mlp_dim=32,
                            head_hidden=16)
 T = 16
-# measured on the second step from the same params and batch: loss within 2e-5 relative,
-# gradient norm within 3e-3; the bounds leave room for other shapes and seeds
-LOSS_RTOL = 1e-2
-GRAD_NORM_RTOL = 5e-2
 
-
-def _dtypes(tree) -> set:
-    return {a.dtype for a in jax.tree.leaves(tree) if jnp.issubdtype(a.dtype, jnp.floating)}
 
 
 def test_params_and_outputs_are_float32_and_blocks_bf16():
@@ -45,7 +37,7 @@ def test_params_and_outputs_are_float32_and_blocks_bf16():
 
     params, out, inter = jax.eval_shape(run)
     inter = {"/".join(k): v for k, v in flatten_dict(inter["intermediates"]).items()}
-    assert _dtypes(params) == {F32} and out.dtype == F32
+    assert float_dtypes(params) == {F32} and out.dtype == F32
     assert inter["block_0/attn/__call__"][0].dtype == BF16
     assert inter["block_0/mlp_in/__call__"][0].dtype == BF16
     assert inter["head_out/__call__"][0].dtype == BF16  # cast to float32 on the way out
@@ -68,12 +60,7 @@ def test_a_bf16_train_step_is_close_to_the_float32_step():
         model = traj.build_model(dataclasses.replace(TINY, compute_dtype=dtype))
         step = jax.jit(partial(tsteps.train_step, model=model, tx=tx, loss=cfg.loss, seed=0))
         out[dtype] = jax.device_get(step(step(state, batch, norm)[0], batch, norm))
-    (_, m32), (n16, m16) = out["float32"], out["bfloat16"]
-    assert float(m16["loss"]) == pytest.approx(float(m32["loss"]), rel=LOSS_RTOL)
-    assert np.isfinite(float(m16["grad_norm"])) and float(m16["grad_norm"]) > 0
-    assert float(m16["grad_norm"]) == pytest.approx(float(m32["grad_norm"]), rel=GRAD_NORM_RTOL)
-    assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(n16.params))
-    assert _dtypes(n16.params) == {F32} and _dtypes(n16.opt_state) == {F32}
+    assert_step_close(out)
 
 
 def test_an_unknown_compute_dtype_is_refused():

@@ -16,14 +16,10 @@ from bmocap_jax.configs import tokenizer as tc
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.tokenizer import steps
 from bmocap_jax.tokenizer.quantizer import EMAQuantizer
+from tests.bf16_checks import F32, LOSS_RTOL, assert_step_close, float_dtypes
 
 TINY = ["model.width=16", "model.code_dim=8", "model.num_codes=16", "model.depth=1"]
 WINDOW = 16
-# One step from the same params and batch (measured: bf16 convolutions move the loss by 1e-6
-# relative and the gradient norm by 1e-3); the bounds leave room for other shapes and seeds.
-LOSS_RTOL = 1e-2
-GRAD_NORM_RTOL = 5e-2
-F32 = jnp.dtype("float32")
 
 
 def _cfg(dtype: str) -> tc.TokenizerConfig:
@@ -35,18 +31,15 @@ def _model(dtype: str):
     return cfg, steps.build_model(cfg.model, cfg.quantizer)
 
 
-def _dtypes(tree) -> set:
-    return {a.dtype for a in jax.tree.leaves(tree) if jnp.issubdtype(a.dtype, jnp.floating)}
-
 
 def test_params_optimizer_state_and_codebook_stay_float32():
     cfg, model = _model("bfloat16")
     assert model.dtype == jnp.bfloat16
     tx = steps.make_optimizer(cfg.optim, 100)
     state = jax.eval_shape(lambda: steps.init_state(model, tx, 0, WINDOW))
-    assert _dtypes(state.params) == {F32}
-    assert _dtypes(state.opt_state) == {F32}
-    assert _dtypes(state.collections["codebook"]) == {F32}
+    assert float_dtypes(state.params) == {F32}
+    assert float_dtypes(state.opt_state) == {F32}
+    assert float_dtypes(state.collections["codebook"]) == {F32}
 
 
 def test_convolutions_run_in_bf16_and_the_quantizer_and_outputs_in_float32():
@@ -67,10 +60,10 @@ def test_convolutions_run_in_bf16_and_the_quantizer_and_outputs_in_float32():
     assert inter["decoder/__call__"][0].dtype == jnp.bfloat16  # cast to float32 by the VQVAE
     q = inter["quantizer/__call__"][0][0]
     assert q.dtype == jnp.bfloat16  # quantised latents go on to the decoder in bf16 ...
-    assert _dtypes(updates["codebook"]) == {F32}  # ... while the EMA state is float32
+    assert float_dtypes(updates["codebook"]) == {F32}  # ... while the EMA state is float32
 
 
-def _dot_operand_dtypes(jaxpr) -> set:
+def _dot_operandfloat_dtypes(jaxpr) -> set:
     """The operand dtypes of every dot_general in a (closed) jaxpr, sub-jaxprs (scan) included."""
     out = set()
     for eqn in jaxpr.eqns:
@@ -79,7 +72,7 @@ def _dot_operand_dtypes(jaxpr) -> set:
         for value in eqn.params.values():
             sub = getattr(value, "jaxpr", value)  # a ClosedJaxpr holds its Jaxpr
             if hasattr(sub, "eqns"):
-                out |= _dot_operand_dtypes(sub)
+                out |= _dot_operandfloat_dtypes(sub)
     return out
 
 
@@ -92,12 +85,12 @@ def test_the_code_search_is_float32_whatever_the_latents_dtype():
     }}
     z = (jax.random.normal(jax.random.key(0), (64, 8)) * 3.0).astype(jnp.bfloat16)
     search = lambda v, z: quantizer.apply(v, z, method=EMAQuantizer.quantize)  # noqa: E731
-    assert _dot_operand_dtypes(jax.make_jaxpr(search)(variables, z).jaxpr) == {F32}
+    assert _dot_operandfloat_dtypes(jax.make_jaxpr(search)(variables, z).jaxpr) == {F32}
     np.testing.assert_array_equal(search(variables, z), search(variables, z.astype(jnp.float32)))
     train = lambda v, z: quantizer.apply(  # noqa: E731
         v, z[None], train=True, mutable=["codebook"], rngs={"quantizer": jax.random.key(2)}
     )
-    assert _dot_operand_dtypes(jax.make_jaxpr(train)(variables, z).jaxpr) == {F32}
+    assert _dot_operandfloat_dtypes(jax.make_jaxpr(train)(variables, z).jaxpr) == {F32}
 
 
 def test_a_bf16_train_step_is_close_to_the_float32_step():
@@ -112,14 +105,10 @@ def test_a_bf16_train_step_is_close_to_the_float32_step():
         cfg, model = _model(dtype)
         step = jax.jit(partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=0))
         results[dtype] = jax.device_get(step(state, batch))
+    assert_step_close(results)
     (_, m32), (n16, m16) = results["float32"], results["bfloat16"]
-    assert float(m16["loss"]) == pytest.approx(float(m32["loss"]), rel=LOSS_RTOL)
     assert float(m16["recon_loss"]) == pytest.approx(float(m32["recon_loss"]), rel=LOSS_RTOL)
-    assert np.isfinite(float(m16["grad_norm"])) and float(m16["grad_norm"]) > 0
-    assert float(m16["grad_norm"]) == pytest.approx(float(m32["grad_norm"]), rel=GRAD_NORM_RTOL)
-    assert all(np.all(np.isfinite(a)) for a in jax.tree.leaves(n16.params))
-    assert _dtypes(n16.params) == {F32} and _dtypes(n16.opt_state) == {F32}
-    assert _dtypes(n16.collections) == {F32}
+    assert float_dtypes(n16.collections) == {F32}
 
 
 def test_an_unknown_compute_dtype_is_refused():
