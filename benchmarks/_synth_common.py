@@ -1,8 +1,9 @@
-"""Shared helpers of the benchmarks: data locations and a small timing utility."""
+"""Shared helpers of the benchmarks: data locations, the machine line and a small timing utility."""
 
 from __future__ import annotations
 
 import os
+import platform
 import time
 from pathlib import Path
 
@@ -57,3 +58,23 @@ def table(rows: list[tuple], header: tuple) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(x) for x in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def machine() -> str:
+    """CPU model (from /proc/cpuinfo) and the cores this process may use."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {cores()} cores"
+
+
+def cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1

@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._synth_common import best_time  # noqa: E402
+from benchmarks._synth_common import best_time, machine  # noqa: E402
 from bmocap_jax.data import toy  # noqa: E402
 from bmocap_jax.features import humanml3d as codec  # noqa: E402
 from bmocap_jax.skeleton import topology as topo  # noqa: E402
@@ -65,8 +65,8 @@ def main() -> None:
         ("decode, numpy per clip", len(subset) / t_np_dec, (sub_frames - len(subset)) / t_np_dec),
     ]
     print(
-        f"device: {jax.devices()[0].platform}, {args.clips} clips padded to {n} frames "
-        f"({frames} valid)"
+        f"machine: {machine()}; device: {jax.devices()[0].platform}, {args.clips} clips padded "
+        f"to {n} frames ({frames} valid)"
     )
     print("| work | clips/s | frames/s |")
     print("|---|---:|---:|")
@@ -77,12 +77,14 @@ def main() -> None:
     print("|---|---:|")
     print(f"| encode: jax / numpy | {rows[0][1] / rows[1][1]:.1f}x |")
     print(
-        "| encode: jax / official process_file (56.5 clips/s) | "
+        "| encode: jax / official process_file (56.5 clips/s, a constant measured elsewhere on "
+        "a 2-core machine) | "
         f"{rows[0][1] / OFFICIAL['encode']:.1f}x |"
     )
     print(f"| decode: jax / numpy | {rows[2][2] / rows[3][2]:.1f}x |")
     print(
-        "| decode: jax / official recover_from_ric (548k frames/s) | "
+        "| decode: jax / official recover_from_ric (548k frames/s, a constant measured "
+        "elsewhere) | "
         f"{rows[2][2] / OFFICIAL['decode_frames']:.1f}x |"
     )
 

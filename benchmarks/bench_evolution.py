@@ -22,7 +22,14 @@ import numpy as np
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 
-from benchmarks._synth_common import best_time, prior_dir, real_poses, table, yaw_copies
+from benchmarks._synth_common import (  # noqa: E402
+    best_time,
+    machine,
+    prior_dir,
+    real_poses,
+    table,
+    yaw_copies,
+)
 from bmocap_jax.stages.pose_prior import load_pose_prior
 from bmocap_jax.synthesis import evolution as ev
 
@@ -109,7 +116,7 @@ def main(argv=None) -> None:
         )
         print(f"full run: first call {first:.1f} s (with compile), second {full:.2f} s")
     print(
-        f"device: {jax.devices()[0].device_kind} x{jax.device_count()}; "
+        f"machine: {machine()}; device: {jax.devices()[0].device_kind} x{jax.device_count()}; "
         f"one-generation compile+first run {compile_s:.1f} s"
     )
     print(

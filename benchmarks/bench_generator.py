@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -38,32 +37,12 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks._synth_common import table  # noqa: E402
+from benchmarks._synth_common import cores, machine, table  # noqa: E402
 from benchmarks.bench_tokenizer import _median_time  # noqa: E402
 
 # --quick: tiny sizes for both parts (seconds).
 QUICK_TRAIN = {"embed_dim": 64, "num_layers": 1, "n_head": 4, "num_codes": 64}
 QUICK_SAMPLE = {"embed_dim": 64, "num_layers": 1, "n_head": 4, "num_codes": 64}
-
-
-def machine() -> str:
-    """CPU model (from /proc/cpuinfo) and the cores this process may use."""
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {cores()} cores"
-
-
-def cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
 
 
 def peak_rss_mb() -> float:

@@ -42,8 +42,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks._synth_common import prior_dir, table  # noqa: E402
-from benchmarks.bench_generator import machine, random_batch, train_flops  # noqa: E402
+from benchmarks._synth_common import machine, prior_dir, table  # noqa: E402
+from benchmarks.bench_generator import random_batch, train_flops  # noqa: E402
 from benchmarks.bench_tokenizer import FLOPS_PER_STEP, _median_time  # noqa: E402
 
 DTYPES = ("float32", "bfloat16")

@@ -18,7 +18,14 @@ import numpy as np
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 
-from benchmarks._synth_common import best_time, prior_dir, real_poses, table, yaw_copies
+from benchmarks._synth_common import (  # noqa: E402
+    best_time,
+    machine,
+    prior_dir,
+    real_poses,
+    table,
+    yaw_copies,
+)
 from bmocap_jax.stages.pose_prior import load_pose_prior
 from bmocap_jax.synthesis import prior as pr
 from tests.synthesis import numpy_prior
@@ -76,7 +83,7 @@ def main(argv=None) -> None:
         ),
     ]
     print(
-        f"device: {jax.devices()[0].device_kind} x{jax.device_count()}; "
+        f"machine: {machine()}; device: {jax.devices()[0].device_kind} x{jax.device_count()}; "
         f"flags equal to the numpy port: {same}"
     )
     print(

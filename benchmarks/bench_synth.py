@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._synth_common import prior_dir  # noqa: E402
+from benchmarks._synth_common import machine, prior_dir  # noqa: E402
 from bmocap_jax.data import toy  # noqa: E402
 from bmocap_jax.stages import pose_prior, synth  # noqa: E402
 from bmocap_jax.synthesis import pipeline  # noqa: E402
@@ -52,6 +52,7 @@ def main() -> None:
             )
             seconds = time.perf_counter() - t0
             rows.append((name, summary, seconds))
+    print(f"machine: {machine()}")
     print(
         f"{args.clips} source clips, multiplier {args.multiplier:g}, trajectory "
         f"{'model' if args.trajectory else 'none (still root)'}; "

@@ -125,6 +125,10 @@ def main() -> None:
         out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=True)
         results[name] = json.loads(out.stdout.strip().splitlines()[-1])
     j, t = results["jax"], results["torch"]
+    sys.path.insert(0, str(REPO))
+    from benchmarks._synth_common import machine
+
+    print(f"machine: {machine()}")
     print(
         f"batch {args.batch} x {args.window} frames, K = {args.codes}, width 512; "
         f"torch threads {t['threads']}"
