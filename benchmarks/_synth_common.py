@@ -1,10 +1,13 @@
-"""Shared helpers of the benchmarks: data locations, the machine line and a small timing utility."""
+"""Shared helpers of the benchmarks: data locations, the machine line and small timing utilities."""
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
 import platform
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -78,3 +81,56 @@ def cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:
         return os.cpu_count() or 1
+
+
+class StageTimer:
+    """Wall time per stage of a library run, from its own functions wrapped in place.
+
+    `patch(owner, attr, stage)` inside `with timer.active():` replaces `owner.attr` (a module
+    global, so calls from inside that module go through it too) by a wrapper that times the
+    call until its JAX outputs are ready (`jax.block_until_ready`); every wrapper is removed on
+    exit. Times are exclusive: a timed call inside another one is booked under
+    "outer / inner" and subtracted from the outer stage, so the rows add up to the time spent
+    in all of them (`seconds`, in the order the stages first ran).
+    """
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._stack: list[list] = []  # [path, child seconds] of the calls running now
+        self._patches: list[tuple[object, str, object]] | None = None
+
+    @contextlib.contextmanager
+    def active(self) -> Iterator[StageTimer]:
+        self._patches = []
+        try:
+            yield self
+        finally:
+            for owner, attr, original in reversed(self._patches):
+                setattr(owner, attr, original)
+            self._patches = None
+
+    def patch(self, owner, attr: str, stage: str) -> None:
+        import jax
+
+        assert self._patches is not None, "patch inside `with timer.active():`"
+        original = getattr(owner, attr)
+
+        @functools.wraps(original)
+        def timed(*args, **kwargs):
+            path = f"{self._stack[-1][0]} / {stage}" if self._stack else stage
+            if self._stack and self._stack[-1][0].rsplit(" / ", 1)[-1] == stage:
+                path = self._stack[-1][0]  # a stage calling itself: one row
+            self.seconds.setdefault(path, 0.0)
+            self._stack.append([path, 0.0])
+            t0 = time.perf_counter()
+            try:
+                return jax.block_until_ready(original(*args, **kwargs))
+            finally:
+                elapsed = time.perf_counter() - t0
+                _, child = self._stack.pop()
+                self.seconds[path] += elapsed - child
+                if self._stack:
+                    self._stack[-1][1] += elapsed
+
+        self._patches.append((owner, attr, original))
+        setattr(owner, attr, timed)

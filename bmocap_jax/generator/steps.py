@@ -53,7 +53,9 @@ def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
 def init_state(
     model: gpt.Text2MotionTransformer, tx: optax.GradientTransformation, seed: int
 ) -> TrainState:
-    return TrainState.create(gpt.init_params(model, rng.stream_key(seed, "params")), tx)
+    """Fresh state, built by one compiled program (tokenizer.steps.init_state says why)."""
+    return jax.jit(lambda: TrainState.create(gpt.init_params(model, rng.stream_key(seed, "params")),
+                                             tx))()
 
 
 def corrupt_inputs(tokens: Array, key: Array, pkeep: float, num_codes: int) -> Array:

@@ -10,6 +10,7 @@ import hashlib
 import json
 import math
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -336,19 +337,30 @@ def _synthesize_shards(out: Path, cfg: SynthConfig, prior, recover, clips,
     if cfg.evolution.selection == "coverage":
         coverage = real_bone_histograms(clips, prior)
     key = rng.root_key(cfg.seed)
-    for shard in tqdm(todo, desc="synth shards", disable=not progress):
-        members = shards[shard]
-        result = pipeline.synthesize(
-            key,
-            [clips[i].joints for i in members],
-            cfg.synthesis,
-            cfg.evolution,
-            prior,
-            recover,
-            clip_indices=np.array(members),
-            coverage=coverage,
-        )
-        _write_shard(out, shard, [clips[i].id for i in members], result)
+    # A shard's files are written on a second thread while the next shard is synthesised (its
+    # JAX computations release the GIL). At most one shard waits to be written, its manifest
+    # still last; the files are the same as when written in turn.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="synth-write") as writer:
+        pending = None
+        for shard in tqdm(todo, desc="synth shards", disable=not progress):
+            members = shards[shard]
+            result = pipeline.synthesize(
+                key,
+                [clips[i].joints for i in members],
+                cfg.synthesis,
+                cfg.evolution,
+                prior,
+                recover,
+                clip_indices=np.array(members),
+                coverage=coverage,
+            )
+            if pending is not None:
+                pending.result()
+            pending = writer.submit(
+                _write_shard, out, shard, [clips[i].id for i in members], result
+            )
+        if pending is not None:
+            pending.result()
 
 
 def _write_shard(out: Path, shard: int, sources: list[str], result: dict) -> None:

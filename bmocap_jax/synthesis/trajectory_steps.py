@@ -57,9 +57,14 @@ def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransfor
 def init_state(
     model: traj.TrajectoryTransformer, tx: optax.GradientTransformation, seed: int, window: int
 ) -> TrainState:
-    x = jnp.zeros((1, window, traj.BODY_DIM), jnp.float32)
-    params = model.init({"params": rng.stream_key(seed, "params")}, x)["params"]
-    return TrainState.create(params, tx)
+    """Fresh state, built by one compiled program (tokenizer.steps.init_state says why)."""
+
+    def fresh() -> TrainState:
+        x = jnp.zeros((1, window, traj.BODY_DIM), jnp.float32)
+        params = model.init({"params": rng.stream_key(seed, "params")}, x)["params"]
+        return TrainState.create(params, tx)
+
+    return jax.jit(fresh)()
 
 
 def train_step(

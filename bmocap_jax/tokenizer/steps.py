@@ -55,10 +55,15 @@ def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransfor
 def init_state(
     model: VQVAE, tx: optax.GradientTransformation, seed: int, window: int
 ) -> TrainState:
-    """Fresh state; the codebook is uninitialised until the first training batch."""
-    x = jnp.zeros((1, window, model.input_dim), jnp.float32)
-    variables = model.init({"params": rng.stream_key(seed, "params")}, x)
-    return TrainState.create(variables["params"], tx, {"codebook": variables["codebook"]})
+    """Fresh state; the codebook is uninitialised until the first training batch. Built by one
+    compiled program (op-by-op it leaves hundreds of MB of the host allocator's memory behind)."""
+
+    def fresh() -> TrainState:
+        x = jnp.zeros((1, window, model.input_dim), jnp.float32)
+        variables = model.init({"params": rng.stream_key(seed, "params")}, x)
+        return TrainState.create(variables["params"], tx, {"codebook": variables["codebook"]})
+
+    return jax.jit(fresh)()
 
 
 
