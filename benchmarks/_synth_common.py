@@ -6,6 +6,7 @@ import contextlib
 import functools
 import os
 import platform
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -89,14 +90,17 @@ class StageTimer:
     `patch(owner, attr, stage)` inside `with timer.active():` replaces `owner.attr` (a module
     global, so calls from inside that module go through it too) by a wrapper that times the
     call until its JAX outputs are ready (`jax.block_until_ready`); every wrapper is removed on
-    exit. Times are exclusive: a timed call inside another one is booked under
-    "outer / inner" and subtracted from the outer stage, so the rows add up to the time spent
-    in all of them (`seconds`, in the order the stages first ran).
+    exit. Times are exclusive: a timed call inside another one (on the same thread) is booked
+    under "outer / inner" and subtracted from the outer stage. `seconds` lists the stages in
+    the order they first ran; `background` holds those that ran off the main thread (they
+    overlap the main thread's, so only the main thread's rows add up to the wall time).
     """
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
-        self._stack: list[list] = []  # [path, child seconds] of the calls running now
+        self.background: set[str] = set()
+        self._local = threading.local()  # .stack: [path, child seconds] of the running calls
+        self._lock = threading.Lock()
         self._patches: list[tuple[object, str, object]] | None = None
 
     @contextlib.contextmanager
@@ -117,20 +121,25 @@ class StageTimer:
 
         @functools.wraps(original)
         def timed(*args, **kwargs):
-            path = f"{self._stack[-1][0]} / {stage}" if self._stack else stage
-            if self._stack and self._stack[-1][0].rsplit(" / ", 1)[-1] == stage:
-                path = self._stack[-1][0]  # a stage calling itself: one row
-            self.seconds.setdefault(path, 0.0)
-            self._stack.append([path, 0.0])
+            stack = self._local.__dict__.setdefault("stack", [])
+            path = f"{stack[-1][0]} / {stage}" if stack else stage
+            if stack and stack[-1][0].rsplit(" / ", 1)[-1] == stage:
+                path = stack[-1][0]  # a stage calling itself: one row
+            with self._lock:
+                self.seconds.setdefault(path, 0.0)
+                if threading.current_thread() is not threading.main_thread():
+                    self.background.add(path)
+            stack.append([path, 0.0])
             t0 = time.perf_counter()
             try:
                 return jax.block_until_ready(original(*args, **kwargs))
             finally:
                 elapsed = time.perf_counter() - t0
-                _, child = self._stack.pop()
-                self.seconds[path] += elapsed - child
-                if self._stack:
-                    self._stack[-1][1] += elapsed
+                _, child = stack.pop()
+                with self._lock:
+                    self.seconds[path] += elapsed - child
+                if stack:
+                    stack[-1][1] += elapsed
 
         self._patches.append((owner, attr, original))
         setattr(owner, attr, timed)

@@ -51,12 +51,14 @@ STAGES = (
     (pipeline, "encode_motions", "feature encoding (263-dim)"),
     (codec, "decode", "decode features -> new_joints"),
     (synth, "_write_shard", "write shard"),
+    (synth, "_wait_for_write", "waiting for the writer thread"),
     (layout, "write_clip", "write clips (.npy)"),
     (synth, "_file_record", "sha256 of the files"),
     (synth, "finalize", "finalize"),
     (synth, "group_averaged_stats", "Mean/Std"),
     (synth, "physics_comparison", "physics comparison"),
 )
+FIXED = ("load source clips", "finalize")  # stages that do not grow with the motions written
 OWN = {  # what a stage's own row holds when its parts have rows of their own
     "load source clips": "split file, checks",
     "write shard": "provenance .npz, manifest .json",
@@ -64,8 +66,10 @@ OWN = {  # what a stage's own row holds when its parts have rows of their own
 }
 
 
-def stage_rows(seconds: dict[str, float], total: float, frames: int) -> list[tuple]:
-    """Table rows: each stage (parts indented under it), "other", and the end-to-end total."""
+def stage_rows(seconds: dict[str, float], total: float, frames: int,
+               background: set[str] = frozenset()) -> list[tuple]:
+    """Table rows: each stage (parts indented under it), "other", and the end-to-end total.
+    Stages in `background` ran on a second thread: marked, and not taken from "other"."""
     parents = {path.split(" / ")[0] for path in seconds if " / " in path}
     rows = []
     for path, sec in seconds.items():
@@ -76,15 +80,18 @@ def stage_rows(seconds: dict[str, float], total: float, frames: int) -> list[tup
             label = f"{name}: {OWN.get(name, 'rest')}"
         else:
             label = name
+        if path in background and not outer:
+            label += " [writer thread]"
         inclusive = sum(v for p, v in seconds.items() if p == path or p.startswith(path + " / "))
-        rows.append((label, sec, inclusive if name in parents and not outer else None, True))
-    other = total - sum(seconds.values())
-    rows += [("other (outside the timed functions)", other, None, False),
+        rows.append((label, sec, inclusive if name in parents and not outer else None,
+                     not name.startswith("waiting")))
+    other = total - sum(v for p, v in seconds.items() if p not in background)
+    rows += [("other (main thread outside the timed functions)", other, None, False),
              ("end-to-end", total, None, True)]
     return [
         (label, f"{sec:.3f}", f"{sec / total:.1%}",
          "" if inclusive is None else f"{inclusive:.3f}",
-         f"{frames / sec:,.0f}" if fps and sec > 0 else "")
+         f"{frames / sec:,.0f}" if fps and sec >= 0.001 else "")
         for label, sec, inclusive, fps in rows
     ]
 
@@ -118,7 +125,8 @@ def main() -> None:
         timer, staged = StageTimer(), 0.0
         with timer.active():
             for module, attr, stage in STAGES:
-                timer.patch(module, attr, stage)
+                if hasattr(module, attr):  # (a library from before a function existed)
+                    timer.patch(module, attr, stage)
             for run in range(args.stage_runs):
                 t0 = time.perf_counter()
                 staged_summary = synth.synthesize_dataset(
@@ -154,8 +162,17 @@ def main() -> None:
         f"warm run by stage: mean of {n} more warm runs ({staged / n:.2f} s, "
         f"{frames * n / staged:,.0f} frames/s end to end with the timers)"
     )
-    print(table(stage_rows(mean, staged / n, frames),
+    print(table(stage_rows(mean, staged / n, frames, timer.background),
                 ("stage", "seconds", "share", "stage total", "frames/s of the stage alone")))
+    if timer.background:
+        print("[writer thread]: a shard's files are written while the next shard is synthesised; "
+              "these rows overlap the others (the main thread's rows add up to the end-to-end)")
+    fixed = sum(v for p, v in mean.items() if p.split(" / ")[0] in FIXED)
+    print(
+        f"without {' and '.join(FIXED)} ({fixed:.2f} s, costs that stop growing with the "
+        f"dataset: finalize reads at most {synth.PHYSICS_CLIPS:,} clips of each set): "
+        f"{frames / (staged / n - fixed):,.0f} frames/s"
+    )
 
 
 if __name__ == "__main__":

@@ -354,13 +354,18 @@ def _synthesize_shards(out: Path, cfg: SynthConfig, prior, recover, clips,
                 clip_indices=np.array(members),
                 coverage=coverage,
             )
-            if pending is not None:
-                pending.result()
+            _wait_for_write(pending)
             pending = writer.submit(
                 _write_shard, out, shard, [clips[i].id for i in members], result
             )
-        if pending is not None:
-            pending.result()
+        _wait_for_write(pending)
+
+
+def _wait_for_write(pending) -> None:
+    """Wait until the shard being written (a Future of `_write_shard`, or None) is on disk;
+    its error, if any, is raised here."""
+    if pending is not None:
+        pending.result()
 
 
 def _write_shard(out: Path, shard: int, sources: list[str], result: dict) -> None:
