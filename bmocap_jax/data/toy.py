@@ -107,9 +107,9 @@ class Controls:
 # --------------------------------------------------------------------------------------------
 # Pose construction (pure jnp).
 
-_X = jnp.array([1.0, 0.0, 0.0])
-_Y = jnp.array([0.0, 1.0, 0.0])
-_Z = jnp.array([0.0, 0.0, 1.0])
+_X = np.array([1.0, 0.0, 0.0], np.float32)  # numpy: importing must not start a JAX backend
+_Y = np.array([0.0, 1.0, 0.0], np.float32)
+_Z = np.array([0.0, 0.0, 1.0], np.float32)
 
 
 def _about(axis, angle):
