@@ -51,7 +51,7 @@ def initialize(
     """Join the multi-process runtime (once per process; a second call is a no-op). Returns
     (process index, process count). Arguments left out come from the JAX_* variables above or
     from the cluster JAX detects."""
-    if is_initialized():
+    if jax.distributed.is_initialized():
         return process_slot()
     coordinator = coordinator or os.environ.get(COORDINATOR_ENV)
     num_processes = num_processes if num_processes is not None else _env_int(NUM_PROCESSES_ENV)
@@ -75,10 +75,6 @@ def initialize(
         coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
     )
     return process_slot()
-
-
-def is_initialized() -> bool:
-    return jax.distributed.is_initialized()
 
 
 def process_slot() -> tuple[int, int]:

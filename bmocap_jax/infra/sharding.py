@@ -37,17 +37,19 @@ def make_mesh(num_devices: int | None = None, axis: str = DATA_AXIS) -> Mesh:
     return Mesh(np.array(devices[:n]), (axis,), axis_types=(AxisType.Auto,))
 
 
-def training_mesh(devices: int | None, batch_size: int) -> Mesh:
+def training_mesh(devices: int | None, *batch_sizes: int) -> Mesh:
     """The data-parallel mesh of a training run over `devices` (run.devices; 0 or None: all)
-    devices; with several processes it must be all of them (every process takes part)."""
+    devices, each of `batch_sizes` divisible by their count; with several processes it must be
+    all of them (every process takes part)."""
     n = devices or jax.device_count()
     if jax.process_count() > 1 and n != jax.device_count():
         raise ConfigError(
             f"run.devices {n}: a run over {jax.process_count()} processes trains on all "
             f"{jax.device_count()} devices (leave run.devices at 0)"
         )
-    if batch_size % n:
-        raise ConfigError(f"data.batch_size {batch_size} is not divisible by {n} devices")
+    for batch_size in batch_sizes:
+        if batch_size % n:
+            raise ConfigError(f"data.batch_size {batch_size} is not divisible by {n} devices")
     return make_mesh(n)
 
 

@@ -228,22 +228,22 @@ def _match_steps(settings: training.StepSettings):
 
 def validate(
     match_eval, state: TrainState, data: TrainingData, cfg: EvaluatorTrainConfig, seed: int,
-    place: Callable[[dict], dict] = lambda batch: batch,
+    place: Callable = lambda tree: tree,
 ) -> dict:
     """Validation loss and R-precision (batches of 32) on fixed validation items (train items if
-    the validation split has fewer than 32); {} when neither has 32 items. `place` puts each
-    batch where the state is (replicated on a mesh over several processes)."""
+    the validation split has fewer than 32); {} when neither has 32 items. `place` puts the word
+    vectors and each batch where the state is (replicated on a mesh over several processes)."""
     items = data.val_items if len(data.val_items) >= EVAL_BATCH else data.items
     if len(items) < EVAL_BATCH:
         return {}
-    glove = None if data.glove_vectors is None else jnp.asarray(data.glove_vectors)
+    glove = place(None if data.glove_vectors is None else jnp.asarray(data.glove_vectors))
     n_batches = max(1, min(cfg.eval_batches, len(items) // EVAL_BATCH))
     order = np.random.default_rng([seed, rngs.stream_id("eval")]).permutation(len(items))
     losses, texts, motions = [], [], []
     for b in range(n_batches):
         idx = order[b * EVAL_BATCH : (b + 1) * EVAL_BATCH]
         batch = place(contrastive_batch(data, cfg, seed, b, items=items, indices=idx))
-        loss, (_, t, m) = match_eval(state.params, batch, place({"glove": glove})["glove"])
+        loss, (_, t, m) = match_eval(state.params, batch, glove)
         losses.append(float(loss))
         texts.append(np.asarray(t))
         motions.append(np.asarray(m))
@@ -277,8 +277,7 @@ def _evaluator_mesh(cfg: EvaluatorTrainConfig):
     replicated on it (`place`), each process feeding its rows of the training batches."""
     if jax.process_count() == 1:
         return sharding.make_mesh(1), lambda tree: tree
-    mesh = sharding.training_mesh(None, cfg.batch_size)
-    sharding.training_mesh(None, cfg.movement_batch_size)  # checks it divides too
+    mesh = sharding.training_mesh(None, cfg.batch_size, cfg.movement_batch_size)
     return mesh, lambda tree: sharding.put_replicated(tree, mesh)
 
 
@@ -320,7 +319,7 @@ def train_evaluator(
                 log.log({"event": "resume", "step": start})
 
     mesh, place = _evaluator_mesh(cfg)
-    state, glove = place(state), place({"glove": glove})["glove"]
+    state, glove = place(state), place(glove)
     common = dict(
         log_path=workdir / LOG,
         log_every=cfg.log_every,

@@ -22,6 +22,7 @@ from bmocap_jax.data import pipelines as data_pipelines
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.evaluation import physics
 from bmocap_jax.features.normalization import group_averaged_stats
+from bmocap_jax.infra import distributed
 from bmocap_jax.infra.logging import library_versions
 from bmocap_jax.synthesis import coverage as coverage_lib
 from bmocap_jax.synthesis import pipeline
@@ -62,8 +63,6 @@ def check_worker(worker) -> tuple[int, int]:
 
 def default_worker() -> tuple[int, int]:
     """(process index, process count) of the JAX multi-process runtime: (0, 1) without it."""
-    from bmocap_jax.infra import distributed
-
     return distributed.process_slot()
 
 
