@@ -97,6 +97,16 @@ def _time_step(step, state, batch, iters: int) -> dict:
 
 
 def tokenizer_row(dtype: str, args) -> dict:
+    from bmocap_jax.configs import tokenizer as tc
+
+    cfg = tc.apply_overrides(
+        tc.PAPER, [*(TINY_TOKENIZER if args.tiny else []), f"model.compute_dtype={dtype}"]
+    )
+    return tokenizer_step_row(cfg, args.iters)
+
+
+def tokenizer_step_row(cfg, iters: int) -> dict:
+    """The timing row of one tokenizer config's jitted train step (random windows)."""
     from functools import partial
 
     import jax
@@ -106,9 +116,7 @@ def tokenizer_row(dtype: str, args) -> dict:
     from bmocap_jax.infra.state import count_params
     from bmocap_jax.tokenizer import steps
 
-    cfg = tc.apply_overrides(
-        tc.PAPER, [*(TINY_TOKENIZER if args.tiny else []), f"model.compute_dtype={dtype}"]
-    )
+    dtype = cfg.model.compute_dtype
     b, w = cfg.data.batch_size, cfg.data.window
     model = steps.build_model(cfg.model, cfg.quantizer)
     tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
@@ -123,13 +131,23 @@ def tokenizer_row(dtype: str, args) -> dict:
     row = {"part": "tokenizer", "dtype": dtype, "batch": f"{b} x {w} frames",
            "params": count_params(state.params), "paper_steps": tc.PAPER.run.steps,
            "sizes": f"width {cfg.model.width}, K {cfg.model.num_codes}, depth {cfg.model.depth}"}
-    row.update(_time_step(step, state, batch, args.iters))
+    row.update(_time_step(step, state, batch, iters))
     flops = FLOPS_PER_STEP * (b / 32) * (w / 64) * (cfg.model.width / 512) ** 2
     row["tflop_s"] = flops / row["step_s"] / 1e12  # scaled from the 32 x 64, width 512 count
     return row
 
 
 def generator_row(dtype: str, args) -> dict:
+    from bmocap_jax.configs import generator as gc
+
+    cfg = gc.apply_overrides(gc.PAPER, [f"model.num_codes={args.generator_codes}",
+                                        *(TINY_GENERATOR if args.tiny else []),
+                                        f"model.compute_dtype={dtype}"])
+    return generator_step_row(cfg, args.iters)
+
+
+def generator_step_row(cfg, iters: int) -> dict:
+    """The timing row of one generator config's jitted train step (random tokens)."""
     from functools import partial
 
     import jax
@@ -138,9 +156,7 @@ def generator_row(dtype: str, args) -> dict:
     from bmocap_jax.generator import steps as gsteps
     from bmocap_jax.infra.state import count_params
 
-    cfg = gc.apply_overrides(gc.PAPER, [f"model.num_codes={args.generator_codes}",
-                                        *(TINY_GENERATOR if args.tiny else []),
-                                        f"model.compute_dtype={dtype}"])
+    dtype = cfg.model.compute_dtype
     m = cfg.model
     sizes = {"num_codes": m.num_codes, "embed_dim": m.embed_dim, "clip_dim": m.clip_dim,
              "block_size": m.block_size, "num_layers": m.num_layers, "n_head": m.n_head,
@@ -158,7 +174,7 @@ def generator_row(dtype: str, args) -> dict:
            "params": count_params(state.params), "paper_steps": gc.PAPER.run.steps,
            "sizes": f"embed {m.embed_dim}, {m.num_layers} + {m.num_layers} layers, "
                     f"{m.n_head} heads, K {m.num_codes}"}
-    row.update(_time_step(step, state, batch, args.iters))
+    row.update(_time_step(step, state, batch, iters))
     row["tflop_s"] = train_flops(sizes, cfg.data.batch_size) / row["step_s"] / 1e12
     return row
 

@@ -100,6 +100,44 @@ def built_once(tmp_path_factory, name: str, build) -> Path:
     return folder
 
 
+def built_in_place(tmp_path_factory, name: str, build) -> Path:
+    """Like built_once, for outputs that must not move once built (they record their own
+    paths): built in the final folder under the lock, finished when its .done marker exists;
+    an unfinished folder left by a crashed run is built again."""
+    import filelock
+
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent
+    folder = base / f"shared-{name}"
+    marker = base / f"shared-{name}.done"
+    with filelock.FileLock(str(folder) + ".lock"):
+        if not marker.is_file():
+            if folder.exists():
+                import shutil
+
+                shutil.rmtree(folder)
+            folder.mkdir()
+            build(folder)
+            marker.write_text("done\n")
+    return folder
+
+
+@pytest.fixture(scope="session")
+def tiny_experiments(tmp_path_factory) -> Path:
+    """Every experiments/*.py run at the `tiny` scale in one workdir (jobs shared), then
+    reported; built once per run (tests/stages/test_experiment.py and the notebooks read it)."""
+    from bmocap_jax.stages import experiment, experiment_report
+
+    def build(folder: Path) -> None:
+        scale = experiment.scale_config("tiny")
+        for path in sorted((REPO / "experiments").glob("*.py")):
+            experiment.run_experiment(path, folder, scale, progress=False)
+        experiment_report.write_report(folder)
+
+    return built_in_place(tmp_path_factory, "tiny_experiments", build)
+
+
 @pytest.fixture(scope="session")
 def captioned_data(tmp_path_factory) -> Path:
     """The tiny captioned dataset of tests/evaluation/captioned.py: 6 families; train 8 clips

@@ -13,7 +13,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "experiment",
         type=Path,
-        help="a file defining get_config() and sweep(), e.g. experiments/codebook_size.py",
+        help="a file defining get_config() and sweep(), e.g. "
+        "experiments/sweeps/codebook_size_sweep.py",
     )
     p.add_argument("--data", type=Path, required=True, help="real dataset")
     p.add_argument(

@@ -431,6 +431,24 @@ def check_same_model(
         )
 
 
+def load_python_file(path: str | Path, what: str, required: Sequence[str] = ()):
+    """The module a .py file (a config or experiment file) defines, with the names it must
+    define checked; a ConfigError names the file and what is missing."""
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{what} file {path} is a directory, expected a .py file")
+    if not path.is_file():
+        raise ConfigError(f"{what} file {path} not found")
+    spec = importlib.util.spec_from_file_location(f"bmocap_{what}_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    missing = [name for name in required if not hasattr(module, name)]
+    if missing:
+        raise ConfigError(f"{path}: a {what} file defines {', '.join(required)}; missing "
+                          f"{', '.join(missing)}")
+    return module
+
+
 def load_config(name_or_path: str, presets: Mapping[str, Any]):
     """A preset by name, or `get_config()` of a Python file (an experiment), its values
     checked (`validate`)."""
@@ -438,16 +456,7 @@ def load_config(name_or_path: str, presets: Mapping[str, Any]):
         return validate(presets[name_or_path], f"config {name_or_path}")
     path = Path(name_or_path)
     if path.suffix == ".py":
-        if path.is_dir():
-            raise ConfigError(f"config file {path} is a directory, expected a .py file")
-        if not path.is_file():
-            raise ConfigError(f"config file {path} not found")
-        spec = importlib.util.spec_from_file_location(f"bmocap_config_{path.stem}", path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        if not hasattr(module, "get_config"):
-            raise ConfigError(f"{path} defines no get_config()")
-        config = module.get_config()
+        config = load_python_file(path, "config", ["get_config"]).get_config()
         expected = {type(p) for p in presets.values()}
         if expected and type(config) not in expected:
             names = ", ".join(sorted(c.__name__ for c in expected))

@@ -805,6 +805,11 @@ def write_summary(ctx: DemoContext, timings: dict) -> Path:
         "",
     ]
     lines += _summary_tables(ctx)
+    lines += ["## The paper's tables", "",
+              "`bmocap experiment run experiments/*.py --scale cpu --workdir "
+              "runs/experiments_cpu` runs every table and figure of the paper on the embedded "
+              "dataset, and `bmocap experiment report` sets the paper's numbers beside ours "
+              "(README, \"Experiments\").", ""]
     lines += ["## Stage times", "", "| stage | seconds |", "|---|---:|"] + [
         f"| {k} | {v:.1f} |" for k, v in timings.items()
     ]

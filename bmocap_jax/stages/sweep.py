@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import importlib.util
 import io as _io
 import json
 from collections.abc import Sequence
@@ -23,22 +22,12 @@ import numpy as np
 from bmocap_jax import fileio
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.configs.tokenizer import TokenizerConfig
-from bmocap_jax.errors import ConfigError
 from bmocap_jax.evaluation import reconstruction
 from bmocap_jax.stages import tokenizer as driver
 
 
 def load_experiment(path: str | Path):
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"experiment file {path} not found")
-    spec = importlib.util.spec_from_file_location(f"bmocap_experiment_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    for name in ("get_config", "sweep"):
-        if not hasattr(module, name):
-            raise ConfigError(f"{path} must define {name}()")
-    return module
+    return config_base.load_python_file(path, "sweep", ["get_config", "sweep"])
 
 
 def member_name(overrides: dict) -> str:

@@ -425,6 +425,7 @@ def evaluate(
         "root_fde_mm": float(np.mean(fde)),
         "mpjpe_mm": pooled["mpjpe_global_mm"],
         "mpjpe_mm_by_group": by_group,
+        "frames_by_group": {g: frames[g] for g in by_group},
         "utilization": metrics.codebook_utilization(used, tokenizer.num_codes),
         "perplexity": metrics.perplexity(used, tokenizer.num_codes),
         "clips": len(feats),

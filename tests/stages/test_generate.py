@@ -96,8 +96,10 @@ def test_greedy_is_deterministic_and_same_for_repeated_prompts(setup, tmp_path):
     assert tokens == [s["tokens"] for s in b["samples"]]
     assert all(t == tokens[0] for t in tokens) and a["samples"][0]["seed"] is None
     first = layout.load_joints(tmp_path / "a", "000_000")
-    for s in a["samples"][1:]:
-        np.testing.assert_array_equal(layout.load_joints(tmp_path / "a", s["id"]), first)
+    for s in a["samples"][1:]:  # same tokens; the decoded rows agree to float32 rounding (an
+        # AMD EPYC's XLA code differs by 1 ulp between rows of one batch, an Intel Xeon's not)
+        np.testing.assert_allclose(layout.load_joints(tmp_path / "a", s["id"]), first,
+                                   rtol=0, atol=1e-6)
 
 
 def test_seeded_sampling_is_reproducible_and_independent_of_n(setup, tmp_path):
@@ -116,9 +118,9 @@ def test_seeded_sampling_is_reproducible_and_independent_of_n(setup, tmp_path):
     b = run(setup, tmp_path / "n4", n=4, seed=7)
     by_id = {s["id"]: s["tokens"] for s in b["samples"]}
     assert all(by_id[s["id"]] == s["tokens"] for s in a["samples"])
-    np.testing.assert_array_equal(
+    np.testing.assert_allclose(  # same tokens; decoded in batches of 4 and 8 rows
         layout.load_features(tmp_path / "n2", "001_001"),
-        layout.load_features(tmp_path / "n4", "001_001"),
+        layout.load_features(tmp_path / "n4", "001_001"), rtol=0, atol=1e-5,
     )
 
 

@@ -2,7 +2,7 @@
 data, same initial params) with `model.compute_dtype` float32 and bfloat16, real data only.
 
     bmocap make-toy-data data/toy
-    bmocap sweep experiments/bf16_accuracy.py --data data/toy --workdir runs/bf16 \
+    bmocap sweep experiments/sweeps/bf16_accuracy.py --data data/toy --workdir runs/bf16 \
         --eval-split test --eval-split ood
 
 Members: the compute dtype of the encoder and decoder convolutions, at the preset's seed and at

@@ -2,7 +2,7 @@
 codebook] stable and avoid collapse", no detail given): `loss.weighting` at K = 512, 2048, 8192,
 real + synthetic 1:2.
 
-    bmocap sweep experiments/loss_weighting.py --data DATA --synthetic SYNTH \
+    bmocap sweep experiments/sweeps/loss_weighting.py --data DATA --synthetic SYNTH \
         --workdir runs/weighting --eval-split test --eval-split ood
 
 Members: 'reconstruction' with weights 1/1 (no weighting: T2M-GPT's loss on the mixed batch),

@@ -1,4 +1,4 @@
-"""Every experiment file in experiments/ defines a valid sweep, and its first member trains."""
+"""Every sweep file in experiments/sweeps/ defines a valid sweep, and its first member trains."""
 
 from pathlib import Path
 
@@ -8,7 +8,7 @@ from bmocap_jax.data import toy
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.stages import sweep
 
-EXPERIMENTS = sorted((Path(__file__).resolve().parents[1] / "experiments").glob("*.py"))
+EXPERIMENTS = sorted((Path(__file__).resolve().parents[1] / "experiments" / "sweeps").glob("*.py"))
 TINY = [
     "model.width=16",
     "model.code_dim=8",
@@ -29,7 +29,7 @@ def toy_root(tmp_path_factory):
 
 
 def test_there_are_experiments():
-    assert {p.name for p in EXPERIMENTS} >= {"codebook_size.py", "mixing_ratio.py"}
+    assert {p.name for p in EXPERIMENTS} >= {"codebook_size_sweep.py", "mixing_ratio_sweep.py"}
 
 
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.name for p in EXPERIMENTS])

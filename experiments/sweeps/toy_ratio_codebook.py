@@ -2,7 +2,7 @@
 
     bmocap make-toy-data runs/toy --clips 280
     bmocap synth runs/toy runs/toy_syn --multiplier 4          # synthetic motion (issue 3)
-    bmocap sweep experiments/toy_ratio_codebook.py --data runs/toy --synthetic runs/toy_syn \
+    bmocap sweep experiments/sweeps/toy_ratio_codebook.py --data runs/toy --synthetic runs/toy_syn \
         --workdir runs/toy_sweep --eval-split test --eval-split ood
 
 6 members x about 3 minutes on 2 CPU cores. Reports MPJPE on held-in test clips and on the

@@ -1,7 +1,7 @@
 """Normalisation ablation of the tokenizer: the dataset's Mean/Std against T2M-GPT's
 evaluator-scaled statistics (root and foot-contact std / 5), real only and real + synthetic 1:2.
 
-    bmocap sweep experiments/tokenizer_normalization.py --data DATA --synthetic SYNTH \
+    bmocap sweep experiments/sweeps/tokenizer_normalization.py --data DATA --synthetic SYNTH \
         --workdir runs/normalization --eval-split test --eval-split ood
 
 Base: `cpu_small` at the demo's 1,200 steps (a few minutes per member on 2 CPU cores). The
