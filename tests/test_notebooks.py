@@ -41,7 +41,10 @@ def test_notebook_runs(path, shared_data):
 
 
 def test_every_notebook_is_committed_executed():
+    """Committed with its outputs: every code cell ran (in order) and some show results."""
     for path in NOTEBOOKS:
         nb = nbformat.read(path, as_version=4)
         code = [c for c in nb.cells if c.cell_type == "code"]
-        assert code and all(c.get("outputs") for c in code), f"{path.name} has unexecuted cells"
+        counts = [c.get("execution_count") for c in code]
+        assert code and counts == list(range(1, len(code) + 1)), f"{path.name}: not executed"
+        assert sum(bool(c.get("outputs")) for c in code) >= len(code) // 2, path.name
