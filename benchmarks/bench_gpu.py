@@ -264,6 +264,20 @@ def render(rows: list[dict]) -> str:
     return table(out, header)
 
 
+def no_gpu_stop(args, report: dict) -> bool:
+    """True (after saying so and writing `report` to --out) when there is no GPU to time and
+    --force-cpu was not given."""
+    import jax
+
+    if jax.default_backend() == "gpu" or args.force_cpu:
+        return False
+    print(f"no GPU present (JAX backend {jax.default_backend()!r}): nothing timed; "
+          "--force-cpu --tiny runs the same code on the CPU")
+    if args.out:
+        args.out.write_text(json.dumps(report, indent=1) + "\n")
+    return True
+
+
 def parse(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
@@ -298,11 +312,7 @@ def main(argv=None) -> int:
     print(f"machine: {machine()}; device: {device_line()}")
     report = {"machine": machine(), "device": device_line(), "backend": jax.default_backend(),
               "tiny": args.tiny, "rows": []}
-    if jax.default_backend() != "gpu" and not args.force_cpu:
-        print(f"no GPU present (JAX backend {jax.default_backend()!r}): nothing timed; "
-              "--force-cpu --tiny runs the same code on the CPU")
-        if args.out:
-            args.out.write_text(json.dumps(report, indent=1) + "\n")
+    if no_gpu_stop(args, report):
         return 0
     rows = []
     for dtype in DTYPES:

@@ -36,6 +36,7 @@ from benchmarks.bench_gpu import (  # noqa: E402
     _hours,
     device_line,
     generator_step_row,
+    no_gpu_stop,
     synth_rows,
     tokenizer_step_row,
 )
@@ -225,11 +226,7 @@ def main(argv=None) -> int:
     print(f"machine: {machine()}; device: {device_line()}")
     report = {"machine": machine(), "device": device_line(), "backend": jax.default_backend(),
               "scale": "tiny" if args.tiny else "paper", "iters": args.iters}
-    if jax.default_backend() != "gpu" and not args.force_cpu:
-        print(f"no GPU present (JAX backend {jax.default_backend()!r}): nothing timed; "
-              "--force-cpu --tiny runs the same code on the CPU")
-        if args.out:
-            args.out.write_text(json.dumps(report, indent=1) + "\n")
+    if no_gpu_stop(args, report):
         return 0
     t = time.perf_counter()
     modules, trains = plan_jobs(report["scale"])

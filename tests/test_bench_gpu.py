@@ -37,6 +37,16 @@ def test_force_cpu_tiny_times_both_dtypes_and_projects_the_paper_run(tmp_path, c
     assert "steps/s" in out and "(300,000 steps)" in out
 
 
+def test_paper_scale_without_a_gpu_says_so_and_exits_0(tmp_path, capsys):
+    from benchmarks import bench_paper_scale as bps
+
+    if jax.default_backend() == "gpu":
+        return
+    assert bps.main(["--out", str(tmp_path / "r.json")]) == 0
+    assert "no GPU present" in capsys.readouterr().out
+    assert json.loads((tmp_path / "r.json").read_text())["scale"] == "paper"
+
+
 def test_paper_scale_estimates_count_each_job_once_in_order():
     """benchmarks/bench_paper_scale.py: the paper-scale plan's training jobs, and estimates of
     steps x seconds per step (timings given here; the timing code is bench_gpu's, above)."""

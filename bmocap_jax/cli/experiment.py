@@ -60,8 +60,10 @@ def run(args: argparse.Namespace) -> int:
     scale = ex.scale_config(args.scale, args.seed)
     inputs = _inputs(args)
     modules = [ex.load_experiment(path) for path in args.experiments]  # all checked first
+    ex.check_inputs(modules, scale, inputs)
+    plan = ex.Plan(scale, inputs)
     for module in modules:  # every job of every file planned before any runs
-        module.members(ex.Plan(scale, inputs))
+        module.members(plan)
     for path in args.experiments:
         ex.run_experiment(path, args.workdir, scale, inputs)
     if not args.no_report:

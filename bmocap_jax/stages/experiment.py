@@ -171,8 +171,13 @@ class Plan:
         """Reconstruction of the test split (MPJPE, code use; FID, R-precision, MM-Dist and
         Diversity on T2M-GPT's crops) and out of distribution: Motion-X++ per subset and paper
         group when --motionx is given, else the dataset's 'ood' split per family."""
-        ood = ({"motionx": _path(self.inputs.motionx), "fps": 20.0}
-               if self.inputs.motionx is not None else {"split": "ood"})
+        if self.inputs.motionx is not None:
+            ood = {"motionx": _path(self.inputs.motionx), "fps": 20.0}
+        elif self.inputs.data is not None:
+            raise ConfigError("out-of-distribution errors on real data need --motionx "
+                              "MOTIONX_FOLDER (only the embedded dataset has held-out families)")
+        else:
+            ood = {"split": "ood"}
         params = {"repeats": self.scale.repeats, "seed": self.scale.seed, "ood": ood}
         return make_job("tokenizer_eval", params, tokenizer=tokenizer, data=self.dataset(),
                         evaluator=self.evaluator())
@@ -180,6 +185,9 @@ class Plan:
     # -- generators
     def text_features(self) -> Job:
         kind = "clip" if self.scale.pretrained or self.inputs.clip is not None else "hashed"
+        if kind == "clip" and self.inputs.clip is None:
+            raise ConfigError("T2M-GPT's generator reads CLIP ViT-B/32 text features: give "
+                              "--clip ViT-B-32.pt")
         return make_job("text_features", {"encoder": kind, "clip": _path(self.inputs.clip)},
                         data=self.dataset())
 
@@ -239,6 +247,38 @@ class Plan:
                   "prefix_frames": self.scale.prefix_frames}
         return make_job("continuation", params, generator=generator,
                         evaluator=self.evaluator())
+
+
+INPUT_FLAGS = {
+    "data": "--data HUMANML3D_FOLDER",
+    "synthetic": "--synthetic SYNTH",
+    "evaluator": "--evaluator T2M_EVALUATOR (converted by 'bmocap import-t2mgpt')",
+    "motionx": "--motionx MOTIONX_FOLDER (the out-of-distribution set)",
+    "t2mgpt_vq": "--t2mgpt-vq (T2M-GPT's VQ-VAE .pth or converted folder)",
+    "t2mgpt_transformer": "--t2mgpt-transformer (T2M-GPT's transformer .pth or folder)",
+    "clip": "--clip ViT-B-32.pt (T2M-GPT's text encoder)",
+}
+
+
+def check_inputs(modules, scale: ScaleConfig, inputs: Inputs) -> None:
+    """Every command-line input the experiments cannot be planned without at this scale,
+    all named in one ConfigError: plan, and on each refusal fill the flag it names with a
+    placeholder and plan again."""
+    probe, needs = inputs, []
+    for _ in range(len(INPUT_FLAGS) + 1):
+        try:
+            for module in modules:
+                module.members(Plan(scale, probe))
+            break
+        except ConfigError as err:
+            field = next((f for f, flag in INPUT_FLAGS.items()
+                          if flag.split()[0] in str(err) and getattr(probe, f) is None), None)
+            if field is None:
+                raise
+            needs.append(INPUT_FLAGS[field])
+            probe = dataclasses.replace(probe, **{field: Path(f"<{field}>")})
+    if needs:
+        raise ConfigError(f"at scale {scale.name!r} these experiments need: " + "; ".join(needs))
 
 
 def prior_name(prior_dir: Path | None) -> str:

@@ -55,6 +55,19 @@ def test_every_file_plans_at_every_scale(path):
 
 
 def test_paper_scale_names_what_it_lacks():
+    modules = [ex.load_experiment(p) for p in FILES]
+    with pytest.raises(ConfigError) as err:
+        ex.check_inputs(modules, PAPER, ex.Inputs(data=Path("HML")))
+    for flag in ("--evaluator", "--t2mgpt-vq", "--t2mgpt-transformer", "--clip", "--motionx"):
+        assert flag in str(err.value)
+    assert "--data" not in str(err.value) and "--synthetic" not in str(err.value)
+    # the synthetic-data table reads only the real data
+    synthetic = [m for m in modules if m.NAME == "synthetic_data"]
+    ex.check_inputs(synthetic, PAPER, ex.Inputs(data=Path("HML")))
+    with pytest.raises(ConfigError, match="--data") as err:
+        ex.check_inputs(synthetic, PAPER, ex.Inputs())
+    assert "--evaluator" not in str(err.value)
+    ex.check_inputs(modules, TINY, ex.Inputs())  # the embedded data needs nothing
     plan = ex.Plan(PAPER, ex.Inputs())
     with pytest.raises(ConfigError, match="--data"):
         plan.dataset()
