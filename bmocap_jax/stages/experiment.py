@@ -13,6 +13,7 @@ members (`members(plan) -> {name: job}`), the paper's numbers and how results be
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import shutil
@@ -47,7 +48,7 @@ class Job:
     def input(self, name: str) -> Job | None:
         return dict(self.inputs).get(name)
 
-    @property
+    @functools.cached_property  # (frozen: computed once; a job's inputs never change)
     def key(self) -> str:
         text = json.dumps(
             {"kind": self.kind, "params": self.params,
@@ -288,23 +289,18 @@ def prior_name(prior_dir: Path | None) -> str:
 
 
 def find_prior_dir(prior_dir: Path | None) -> Path | None:
-    import os
-
+    """--prior-dir when given (checked), else where the demo finds the prior (the shared data
+    or $BMOCAP_POSE_PRIOR_DIR), else None."""
     from bmocap_jax.stages import demo, pose_prior
 
-    candidates = [Path(prior_dir)] if prior_dir is not None else []
-    if os.environ.get(pose_prior.ENV_VAR):
-        candidates.append(Path(os.environ[pose_prior.ENV_VAR]))
-    shared = demo._find_shared_samples()
-    if shared is not None:
-        candidates.append(shared / "pose_prior")
-    for folder in candidates:
-        if all((folder / f).is_file() for f in (pose_prior.MODEL_FILE, pose_prior.STATIC_FILE)):
-            return folder
     if prior_dir is not None:
-        raise DataError(f"--prior-dir {prior_dir}: no {pose_prior.MODEL_FILE} and "
-                        f"{pose_prior.STATIC_FILE} there")
-    return None
+        if not all((Path(prior_dir) / f).is_file()
+                   for f in (pose_prior.MODEL_FILE, pose_prior.STATIC_FILE)):
+            raise DataError(f"--prior-dir {prior_dir}: no {pose_prior.MODEL_FILE} and "
+                            f"{pose_prior.STATIC_FILE} there")
+        return Path(prior_dir)
+    found = demo.find_inputs(demo._find_shared_samples())["pose_prior"]
+    return Path(found["path"]) if found["found"] else None
 
 
 # --------------------------------------------------------------------------------------------
