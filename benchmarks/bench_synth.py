@@ -29,6 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._synth_common import StageTimer, machine, prior_dir, table  # noqa: E402
+from bmocap_jax import fileio  # noqa: E402
 from bmocap_jax.data import humanml3d as layout  # noqa: E402
 from bmocap_jax.data import toy  # noqa: E402
 from bmocap_jax.features import humanml3d as codec  # noqa: E402
@@ -52,7 +53,7 @@ STAGES = (
     (codec, "decode", "decode features -> new_joints"),
     (synth, "_write_shard", "write shard"),
     (synth, "_wait_for_write", "waiting for the writer thread"),
-    (layout, "write_clip", "write clips (.npy)"),
+    (fileio, "write_many", "write clips (.npy)"),
     (synth, "_file_record", "sha256 of the files"),
     (synth, "finalize", "finalize"),
     (synth, "group_averaged_stats", "Mean/Std"),

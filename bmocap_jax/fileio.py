@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import io
 import json
 import os
+import secrets
 import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -153,10 +155,69 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
-def save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
+def npy_bytes(array: np.ndarray) -> bytes:
+    """The bytes `np.save` writes for `array` (no pickles)."""
     buf = io.BytesIO()
     np.save(buf, np.asarray(array), allow_pickle=False)
-    write_bytes(path, buf.getvalue())
+    return buf.getvalue()
+
+
+def save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
+    write_bytes(path, npy_bytes(array))
+
+
+def write_many(files: Iterable[tuple[str | os.PathLike, bytes]]) -> None:
+    """Write many files, each atomically as `write_bytes` does (same modes, same errors), with
+    each folder checked and created once and the umask read once: for thousands of small files
+    (a synthesis shard's clips) the per-file checks cost more than the writing."""
+    folders: set[Path] = set()
+    new_mode = 0o666 & ~current_umask()
+    for path, data in files:
+        path = Path(path)
+        if path.parent not in folders:
+            _check_writable_target(path)
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise DataError(f"{path}: cannot write it ({_where(exc, path)})") from exc
+            folders.add(path.parent)
+        _write_one(path, data, new_mode)
+
+
+def _write_one(path: Path, data: bytes, new_mode: int) -> None:
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, new_mode)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        try:
+            old = os.stat(path)
+            if stat.S_ISDIR(old.st_mode):
+                raise DataError(f"{path}: is a directory, expected a file path to write")
+            if stat.S_ISREG(old.st_mode):
+                os.chmod(tmp, stat.S_IMODE(old.st_mode))  # an existing file keeps its mode
+        except FileNotFoundError:
+            pass
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise DataError(f"{path}: cannot write it ({_where(exc, path)})") from exc
+    except DataError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def save_tensors(

@@ -9,6 +9,7 @@ import csv
 import dataclasses
 import io as _io
 import math
+import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -161,24 +162,28 @@ def _check_array(
     return arr.astype(np.float32, copy=False)
 
 
-def _check_npy_header(path: Path) -> None:
-    """The header's shape and dtype must account for exactly the bytes the file holds, so a
-    forged header can never make the reader allocate more than the file's size."""
+def _read_npy(path: Path) -> np.ndarray:
+    """One open, one read into a fresh writable array. The header's shape and dtype must account
+    for exactly the bytes the file holds, so a forged header can never make the reader allocate
+    more than the file's size; object (pickled) arrays are refused."""
     fmt = np.lib.format
     with open(path, "rb") as f:
         version = fmt.read_magic(f)
         read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
-        shape, _, dtype = read(f, max_header_size=10_000)
-        offset = f.tell()
-    if dtype.hasobject:
-        return  # np.load refuses pickled arrays below
-    size = path.stat().st_size - offset
-    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
-    if need != size:
-        raise DataError(
-            f"{path}: its header declares an array of shape {tuple(shape)} ({need} bytes) but "
-            f"the file holds {size} bytes after it (truncated or damaged)"
-        )
+        shape, fortran, dtype = read(f, max_header_size=10_000)
+        if dtype.hasobject:
+            raise DataError(f"{path}: unreadable (an object array: pickles are never loaded)")
+        size = os.fstat(f.fileno()).st_size - f.tell()
+        need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+        if need != size:
+            raise DataError(
+                f"{path}: its header declares an array of shape {tuple(shape)} ({need} bytes) "
+                f"but the file holds {size} bytes after it (truncated or damaged)"
+            )
+        arr = np.empty(shape, dtype, order="F" if fortran else "C")
+        if need and f.readinto(memoryview(arr.reshape(-1, order="A")).cast("B")) != need:
+            raise DataError(f"{path}: shorter than its size when read (changed while read)")
+    return arr
 
 
 def load_npy(path: Path) -> np.ndarray:
@@ -186,8 +191,7 @@ def load_npy(path: Path) -> np.ndarray:
     header, or pickled is a DataError."""
     path = fileio.check_file(path)
     try:
-        _check_npy_header(path)
-        return np.load(path, allow_pickle=False)
+        return _read_npy(path)
     except DataError:
         raise
     except Exception as exc:  # noqa: BLE001 - any reader failure is a data problem

@@ -38,6 +38,24 @@ _READ_ERRORS = (OSError, ValueError, KeyError)
 _MAYBE_READ_ERRORS = (TypeError, AttributeError)
 
 
+def _save_replicated_arrays_whole() -> None:
+    """Replicated arrays are saved whole by one replica. Orbax's default on CPU splits each
+    across its replicas with a compiled slice per array shape (measured: 8.3 s for the first
+    save of a 60-array state replicated on 4 devices, 0.4 s whole); on GPU orbax saves whole
+    itself. Speed only: where this orbax lacks the module, its default stays."""
+    try:
+        from orbax.checkpoint._src.metadata import array_metadata_store
+    except ImportError:
+        return
+    handler = ocp.type_handlers.ArrayHandler(
+        use_replica_parallel=False, array_metadata_store=array_metadata_store.Store()
+    )
+    ocp.type_handlers.register_type_handler(jax.Array, handler, override=True)
+
+
+_save_replicated_arrays_whole()
+
+
 def abstract_like(tree, sharding=None):
     """ShapeDtypeStructs of `tree` (arrays or ShapeDtypeStructs), with `sharding` if given."""
 

@@ -22,7 +22,6 @@ from bmocap_jax.generator.text import CLIPTextConfig, TextEncoder
 from bmocap_jax.interop.torch_checkpoint import (
     _import_torch,
     check_state_dict,
-    file_sha256,
     load_torch_file,
     to_numpy_tree,
 )
@@ -305,6 +304,6 @@ def load_clip(path: str | Path, batch_size: int = 32, heads: int | None = None) 
         tokenizer=tokenizer,
         batch_size=batch_size,
         name=f"clip:{path.name}",
-        fingerprint=file_sha256(path),
+        fingerprint=fileio.file_sha256(path),
         meta={"source": str(path), "format": fmt, "activation": "quick_gelu"},
     )

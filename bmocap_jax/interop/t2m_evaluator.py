@@ -22,7 +22,6 @@ from bmocap_jax.evaluation.evaluator import model_from_config
 from bmocap_jax.evaluation.inference import Evaluator
 from bmocap_jax.interop.torch_checkpoint import (
     check_state_dict,
-    file_sha256,
     flatten,
     load_meta_stats,
     load_torch_file,
@@ -397,7 +396,7 @@ def convert_official(
     provenance = {
         "source": "official T2M evaluator",
         "checkpoint": Path(checkpoint).name,
-        "checkpoint_sha256": file_sha256(checkpoint),
+        "checkpoint_sha256": fileio.file_sha256(checkpoint),
         "glove_dir": Path(glove_dir).name,
         "meta": None if meta_dir is None else str(Path(meta_dir).name),
     }

@@ -24,7 +24,6 @@ from bmocap_jax.generator import gpt as gpt_lib
 from bmocap_jax.generator.inference import Generator
 from bmocap_jax.interop.torch_checkpoint import (
     check_state_dict,
-    file_sha256,
     flatten,
     load_meta_stats,
     load_state_dict,
@@ -345,7 +344,7 @@ def is_converted_folder(path: str | Path) -> bool:
 
 
 def _source(path: Path, key: str, entries: int) -> dict:
-    return {"file": path.name, "sha256": file_sha256(path), "key": key, "entries": entries}
+    return {"file": path.name, "sha256": fileio.file_sha256(path), "key": key, "entries": entries}
 
 
 def load_vqvae(path: str | Path, *, meta: str | Path | None = None, dilation_growth: int = 3,
@@ -838,7 +837,7 @@ def export(out: str | Path, tokenizer: Tokenizer, generator: Generator | None = 
     files[EXPORT_MEAN] = {"shape": list(norm.mean.shape)}
     files[EXPORT_STD] = {"shape": list(norm.std.shape)}
     for name, info in files.items():
-        info["sha256"] = file_sha256(out / name)
+        info["sha256"] = fileio.file_sha256(out / name)
     config["files"] = files
     if sources:
         config["sources"] = sources

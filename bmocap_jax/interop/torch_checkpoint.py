@@ -7,7 +7,6 @@ it once weights are converted to the torch-free format (safetensors + JSON).
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -125,14 +124,6 @@ def unflatten(flat: Mapping[str, np.ndarray]) -> dict:
             node = node.setdefault(p, {})
         node[leaf] = v
     return tree
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_meta_stats(meta_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:

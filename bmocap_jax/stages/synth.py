@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import sys
@@ -91,17 +92,9 @@ def check_config(cfg: SynthConfig) -> None:
         raise ConfigError(f"synthesis.frames must be at least 2, got {cfg.synthesis.frames}")
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _file_record(out: Path, rel: str) -> dict:
-    path = out / rel
-    return {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+def _file_record(data: bytes) -> dict:
+    """A written file's manifest record, from its bytes in memory (not read back)."""
+    return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
 def shard_files(shard: int, ids: list[str]) -> list[str]:
@@ -134,7 +127,7 @@ def shard_damage(out: Path, shard: int, sources: list[str]) -> str | None:
         size = file.stat().st_size
         if "bytes" in want and size != want["bytes"]:
             return f"{rel} has {size} bytes, {want['bytes']} recorded"
-        if "sha256" in want and _sha256(file) != want["sha256"]:
+        if "sha256" in want and fileio.file_sha256(file) != want["sha256"]:
             return f"{rel} differs from its recorded sha256"
     return None
 
@@ -368,31 +361,31 @@ def _wait_for_write(pending) -> None:
 
 
 def _write_shard(out: Path, shard: int, sources: list[str], result: dict) -> None:
-    """A shard's clips, its provenance arrays, and last its manifest."""
+    """A shard's clips, its provenance arrays, and last its manifest (hashed in memory)."""
     ids = [f"syn_{shard:05d}_{k:04d}" for k in range(result["features"].shape[0])]
+    files: dict[str, bytes] = {}
     for k, clip_id in enumerate(ids):
-        layout.write_clip(
-            out, clip_id, joints=result["new_joints"][k], features=result["features"][k]
-        )
-    buf_path = out / PROVENANCE_DIR / f"{shard:05d}.npz"
-    with fileio.atomic_path(buf_path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(
-                fh,
-                group=np.array([sources[result["group_first_clip"][g]] for g in result["group"]]),
-                source=np.array([sources[c] if c >= 0 else "" for c in result["source_clip"]]),
-                **{
-                    k: result[k]
-                    for k in ("start_generation", "end_generation", "start_score", "end_score")
-                },
-            )
+        files[f"{layout.FEATURES_DIR}/{clip_id}.npy"] = fileio.npy_bytes(
+            np.asarray(result["features"][k], np.float32))
+        files[f"{layout.JOINTS_DIR}/{clip_id}.npy"] = fileio.npy_bytes(
+            np.asarray(result["new_joints"][k], np.float32))
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        group=np.array([sources[result["group_first_clip"][g]] for g in result["group"]]),
+        source=np.array([sources[c] if c >= 0 else "" for c in result["source_clip"]]),
+        **{k: result[k]
+           for k in ("start_generation", "end_generation", "start_score", "end_score")},
+    )
+    files[f"{PROVENANCE_DIR}/{shard:05d}.npz"] = buf.getvalue()
+    fileio.write_many((out / rel, data) for rel, data in files.items())
     stats = result["stats"]
     fileio.write_json(
         shard_manifest(out, shard),
         {
             "shard": shard,
             "ids": ids,
-            "files": {rel: _file_record(out, rel) for rel in shard_files(shard, ids)},
+            "files": {rel: _file_record(files[rel]) for rel in shard_files(shard, ids)},
             "sources": sources,
             "source_poses": result["source_poses"].tolist(),
             "population": result["population"].tolist(),

@@ -6,7 +6,6 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -112,15 +111,11 @@ def write_text_features(
         **info,
         "count": len(texts),
         "features_file": FEATURES_FILE,
-        "features_sha256": _sha256(features_path),
+        "features_sha256": fileio.file_sha256(features_path),
         "captions": {t: i for i, t in enumerate(texts)},
     }
     fileio.write_json(out_dir / INDEX_FILE, index)  # written last: a cache without it is none
     return index
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,7 +183,7 @@ def load_text_features(
     if features is None or features.shape != (count, dim):
         shape = None if features is None else features.shape
         raise DataError(f"{features_path}: features {shape}, index expects ({count}, {dim})")
-    if index.get("features_sha256") not in (None, _sha256(features_path)):
+    if index.get("features_sha256") not in (None, fileio.file_sha256(features_path)):
         raise DataError(f"{features_path}: does not match {index_path} (written by another run?)")
     rows = sorted(captions.values()) if captions else []
     if len(captions) != count or rows != list(range(count)):

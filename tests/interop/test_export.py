@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bmocap_jax import fileio
 from bmocap_jax.configs import tokenizer as tc
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.normalization import Normalizer
@@ -124,7 +125,7 @@ def test_round_trip_same_codes_logits_stats_and_config(exported):
         "n_head": 2, "drop_out_rate": 0.1, "fc_rate": 4,
     }
     assert "--nb-code 16" in on_disk["flags"] and "--n-head-gpt 2" in on_disk["flags"]
-    assert on_disk["files"]["vqvae.pth"]["sha256"] == t2mgpt.file_sha256(out / "vqvae.pth")
+    assert on_disk["files"]["vqvae.pth"]["sha256"] == fileio.file_sha256(out / "vqvae.pth")
     assert on_disk["files"]["trans.pth"]["entries"] == len(t2mgpt.gpt_expected_shapes(GPT))
 
 

@@ -13,6 +13,7 @@ import jax
 import numpy as np
 import pytest
 
+from bmocap_jax import fileio
 from bmocap_jax.configs.evaluator import EvaluatorModelConfig
 from bmocap_jax.data.humanml3d import Caption
 from bmocap_jax.data.text_motion import POS_CLASSES, Vocabulary, encode_captions
@@ -330,7 +331,7 @@ def test_flatten_sha256_and_meta_stats(tmp_path):
     np.testing.assert_array_equal(back["a"]["c"]["d"], tree["a"]["c"]["d"])
     assert sorted(back["a"]) == ["b", "c"]
     (tmp_path / "f.bin").write_bytes(b"x" * 3_000_000)
-    assert tc.file_sha256(tmp_path / "f.bin") == hashlib.sha256(b"x" * 3_000_000).hexdigest()
+    assert fileio.file_sha256(tmp_path / "f.bin") == hashlib.sha256(b"x" * 3_000_000).hexdigest()
     meta = tmp_path / "meta"
     meta.mkdir()
     np.save(meta / "Mean.npy", np.arange(4, dtype=np.float64))  # capitalised names are found too

@@ -125,8 +125,8 @@ def test_features_from_another_run_are_refused(data, cache, tmp_path):
 
 def test_cli_with_clip_weights(data, tmp_path, capsys):
     """A tiny random CLIP (safetensors) through the whole command; needs open_clip's tokenizer."""
+    from bmocap_jax.fileio import file_sha256
     from bmocap_jax.interop import clip
-    from bmocap_jax.interop.torch_checkpoint import file_sha256
 
     torch = pytest.importorskip("torch", reason="needs pip install 'bmocap_jax[clip]'")
     clip._let_torchvision_import_without_ops(torch)
