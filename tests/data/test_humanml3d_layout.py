@@ -94,3 +94,25 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path):
             raise RuntimeError("interrupted")
     assert target.read_text() == "old"
     assert not list(tmp_path.glob(".x.txt.*"))
+
+
+@pytest.mark.parametrize(
+    "array",
+    [
+        np.random.default_rng(0).normal(size=(5, 263)).astype(np.float32),
+        np.asfortranarray(np.random.default_rng(1).normal(size=(4, 22, 3))),
+        np.arange(6, dtype=">i4").reshape(2, 3),
+        np.zeros((0, 263), np.float32),
+        np.float64(2.5) * np.ones(()),
+    ],
+    ids=["float32", "fortran", "big_endian", "empty", "scalar"],
+)
+def test_npy_reader_equals_np_load(tmp_path, array):
+    """The one-open reader gives what np.load gives: values, dtype, shape, memory order, and a
+    writable array."""
+    path = tmp_path / "a.npy"
+    np.save(path, array)
+    got, want = layout.load_npy(path), np.load(path)
+    assert got.dtype == want.dtype and got.shape == want.shape
+    assert got.flags.f_contiguous == want.flags.f_contiguous and got.flags.writeable
+    np.testing.assert_array_equal(got, want)
