@@ -83,3 +83,17 @@ def test_file_sha256_reads_in_blocks(tmp_path):
     data = bytes(range(256)) * 9000  # over one 1 MiB block
     (tmp_path / "f.bin").write_bytes(data)
     assert fileio.file_sha256(tmp_path / "f.bin") == hashlib.sha256(data).hexdigest()
+
+
+def test_write_many_names_a_folder_it_may_not_write_in(tmp_path, monkeypatch):
+    folder = tmp_path / "out"
+    folder.mkdir()
+
+    def denied(path, *args, **kwargs):  # what a folder this user may not write in gives
+        raise PermissionError(13, "Permission denied", os.fspath(path))
+
+    monkeypatch.setattr(fileio.os, "open", denied)
+    with pytest.raises(fileio.DataError) as info:
+        fileio.write_many([(folder / "f.npy", b"x")])
+    assert f"{folder / 'f.npy'}: cannot write it ({folder}: permission denied)" in str(info.value)
+    assert list(folder.iterdir()) == []
