@@ -83,6 +83,20 @@ def report_skipped(loaded: LoadResult, root, split: str, record: str) -> dict:
     return report
 
 
+# Batches a training iterator reads ahead, and its reader threads. grain's defaults (16 threads,
+# 500 elements) read 500 batches ahead: measured on a 14-clip set, 7 s of CPU spent while a
+# 12-step run compiled, and at the paper's batch (256 x 64 x 263 float32) 8.6 GB of memory.
+PREFETCH_BATCHES = 8
+READER_THREADS = 2
+
+
+def iterate(ds: grain.MapDataset) -> grain.DatasetIterator:
+    """A checkpointable iterator over batches `ds`, reading PREFETCH_BATCHES ahead on
+    READER_THREADS threads (the order, and so every batch, does not depend on them)."""
+    options = grain.ReadOptions(num_threads=READER_THREADS, prefetch_buffer_size=PREFETCH_BATCHES)
+    return iter(ds.to_iter_dataset(read_options=options))
+
+
 def process_batches(
     elements: grain.MapDataset, batch_size: int, process: tuple[int, int] = (0, 1)
 ) -> grain.MapDataset:

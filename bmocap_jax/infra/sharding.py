@@ -7,6 +7,7 @@ Meshes use Auto axis types: under the Explicit default a contraction over the sh
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
@@ -85,8 +86,10 @@ def put_batch(batch, mesh: Mesh):
 
 
 def put_replicated(tree, mesh: Mesh):
+    """Every leaf (the same on every process) replicated over `mesh`; host arrays become jax
+    arrays first, which a mesh over several processes requires."""
     sharding = replicated(mesh)
-    return jax.tree.map(lambda x: jax.device_put(x, sharding), tree)
+    return jax.tree.map(lambda x: jax.device_put(jnp.asarray(x), sharding), tree)
 
 
 def jit_train_step(step_fn, mesh: Mesh, replicated_args: int = 0):

@@ -14,7 +14,7 @@ import numpy as np
 from bmocap_jax import rng
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.configs.generator import GeneratorConfig, config_from_dict
-from bmocap_jax.data import text_tokens
+from bmocap_jax.data import pipelines, text_tokens
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.generator import steps as gsteps
 from bmocap_jax.generator.inference import Generator
@@ -232,7 +232,7 @@ def train(
         "tokenizer_hash": tokenizer_hash,
         "text_encoder": meta.get("encoder", {}).get("fingerprint"),
     }
-    iterator = iter(ds.to_iter_dataset())
+    iterator = pipelines.iterate(ds)
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
     start = ckpt.latest_step()
     if start is not None:
@@ -335,7 +335,7 @@ def validation_loss(
         ],
     )
     ds, _, _ = training_batches(Path(tokens), Path(text_features), cfg)
-    it = iter(ds.to_iter_dataset())
+    it = pipelines.iterate(ds)
     losses, accs = [], []
     fn = jax.jit(partial(gsteps.eval_loss, model=generator.model))
     for _ in range(batches):

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from functools import lru_cache, partial
+from functools import lru_cache
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from bmocap_jax import fileio
+from bmocap_jax import fileio, rng
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.configs.tokenizer import DataConfig, TokenizerConfig, config_from_dict
 from bmocap_jax.data import humanml3d as layout
@@ -120,7 +120,7 @@ def _batch_iterator(data: TrainingData, cfg: TokenizerConfig):
         std=np.asarray(data.normalizer.std),
         process=distributed.process_slot(),
     )
-    return iter(ds.to_iter_dataset())
+    return pipelines.iterate(ds)
 
 
 def _checkpoint_tree(state: TrainState, normalizer: Normalizer) -> dict:
@@ -129,13 +129,8 @@ def _checkpoint_tree(state: TrainState, normalizer: Normalizer) -> dict:
 
 
 def _abstract_tree(cfg: TokenizerConfig, mesh) -> dict:
-    model = steps.build_model(cfg.model, cfg.quantizer)
-    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
     shapes = jax.eval_shape(
-        lambda: _checkpoint_tree(
-            steps.init_state(model, tx, cfg.run.seed, cfg.data.window),
-            Normalizer.identity(cfg.model.input_dim),
-        )
+        lambda: _checkpoint_tree(fresh_state(cfg), Normalizer.identity(cfg.model.input_dim))
     )
     return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
 
@@ -184,21 +179,56 @@ def _init_from(
     ), source.normalizer
 
 
+# The optimiser settings read at run time (run_values), not compiled into the step.
+_RUN_TIME_OPTIM = {"lr": 0.0, "warmup_steps": 0, "milestone_fractions": (), "milestones": (),
+                   "gamma": 1.0}
+
+
+def run_values(cfg: TokenizerConfig) -> dict:
+    """What the jitted step reads at run time: the seed's key and the learning-rate schedule.
+    Runs that differ only in seed, steps, lr, warm-up or milestones share one compiled program
+    (a seed or lr sweep compiles once)."""
+    key = np.asarray(jax.random.key_data(rng.root_key(cfg.run.seed)))  # host data: any mesh
+    return {"key": key, "schedule": steps.schedule_values(cfg.optim, cfg.run.steps)}
+
+
+def jitted_step(cfg: TokenizerConfig, n_dev: int):
+    """The jitted, sharded train step `fn(state, batch, run_values(cfg))` for cfg's model."""
+    return _jitted_step(cfg.model, cfg.quantizer, cfg.loss, _compiled_optim(cfg), n_dev)
+
+
+def _compiled_optim(cfg: TokenizerConfig):
+    return dataclasses.replace(cfg.optim, **_RUN_TIME_OPTIM)
+
+
 @lru_cache(maxsize=4)
-def _jitted_step(
-    model_cfg, quantizer_cfg, loss_cfg, optim_cfg, total_steps: int, seed: int, n_dev: int
-):
-    """The jitted, sharded train step, cached on the frozen configs it depends on: training the
-    same model again in one process (resume, the demo, sweeps) compiles once."""
-    step = partial(
-        steps.train_step,
-        model=steps.build_model(model_cfg, quantizer_cfg),
-        tx=steps.make_optimizer(optim_cfg, total_steps),
-        loss=loss_cfg,
-        seed=seed,
-        schedule=steps.learning_rate_schedule(optim_cfg, total_steps),
-    )
-    return sharding.jit_train_step(step, sharding.make_mesh(n_dev))
+def _state_optimizer(optim_cfg):
+    """The optimiser states are built with (steps.init_state): one object per config, so its
+    compiled program is reused. Its schedule never runs: the step reads the rate from
+    run_values."""
+    return steps.make_optimizer(optim_cfg, 0)
+
+
+def fresh_state(cfg: TokenizerConfig) -> TrainState:
+    """A fresh train state for cfg (params from cfg.run.seed)."""
+    model = steps.build_model(cfg.model, cfg.quantizer)
+    return steps.init_state(model, _state_optimizer(_compiled_optim(cfg)), cfg.run.seed,
+                            cfg.data.window)
+
+
+@lru_cache(maxsize=4)
+def _jitted_step(model_cfg, quantizer_cfg, loss_cfg, optim_cfg, n_dev: int):
+    """Cached on the frozen configs the program depends on: training the same model again in
+    one process (resume, the demo, sweeps, other seeds or step counts) traces once."""
+    model = steps.build_model(model_cfg, quantizer_cfg)
+
+    def step(state: TrainState, batch: dict, run: dict):
+        schedule = steps.schedule_from(run["schedule"])
+        tx = steps.make_optimizer(optim_cfg, 0, schedule)
+        return steps.train_step(state, batch, model=model, tx=tx, loss=loss_cfg,
+                                seed=jax.random.wrap_key_data(run["key"]), schedule=schedule)
+
+    return sharding.jit_train_step(step, sharding.make_mesh(n_dev), replicated_args=1)
 
 
 def train(
@@ -231,8 +261,6 @@ def train(
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = sharding.training_mesh(cfg.run.devices, cfg.data.batch_size)
     n_dev = mesh.size
-    model = steps.build_model(cfg.model, cfg.quantizer)
-    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
     repl = sharding.replicated(mesh)
 
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
@@ -249,7 +277,7 @@ def train(
         previous = fileio.read_json(run_file) if run_file.is_file() else {}
         normalization = previous.get("normalization", {"source": "the checkpoint's statistics"})
     else:
-        state = steps.init_state(model, tx, cfg.run.seed, cfg.data.window)
+        state = fresh_state(cfg)
         normalizer, normalization = data.normalizer, data.normalization
         resumed_from = None
         if init_from is not None:
@@ -283,9 +311,7 @@ def train(
         )
         truncate_jsonl(workdir / LOG, start)
 
-    step_fn = _jitted_step(
-        cfg.model, cfg.quantizer, cfg.loss, cfg.optim, cfg.run.steps, cfg.run.seed, n_dev
-    )
+    step_fn = jitted_step(cfg, n_dev)
     config_dict = config_base.to_dict(cfg)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
     state, last = loop.run_steps(
@@ -309,6 +335,7 @@ def train(
         },
         desc="tokenizer",
         progress=progress,
+        step_args=(sharding.put_replicated(run_values(cfg), mesh),),
     )
     ckpt.close()
     return {

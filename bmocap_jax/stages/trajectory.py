@@ -167,7 +167,7 @@ def train(
     tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
 
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
-    iterator = iter(
+    iterator = pipelines.iterate(
         pipelines.padded_window_batches(
             data.clips,
             min_window=cfg.data.min_window,
@@ -176,7 +176,7 @@ def train(
             seed=cfg.run.seed,
             start_probability=cfg.data.start_probability,
             process=distributed.process_slot(),
-        ).to_iter_dataset()
+        )
     )
     start = ckpt.latest_step()
     if start is not None:

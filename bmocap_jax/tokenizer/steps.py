@@ -37,18 +37,32 @@ def build_model(model: ModelConfig, quantizer: QuantizerConfig) -> VQVAE:
     return VQVAE(**fields, **dataclasses.asdict(quantizer), dtype=dtype)
 
 
+def schedule_values(cfg: OptimConfig, total_steps: int) -> dict:
+    """The learning-rate schedule's settings as arrays (infra.schedules.warmup_multistep_values):
+    milestones are cfg.milestones plus cfg.milestone_fractions of `total_steps`."""
+    milestones = schedules.resolve_milestones(cfg.milestones, cfg.milestone_fractions, total_steps)
+    return schedules.warmup_multistep_values(cfg.lr, cfg.warmup_steps, milestones, cfg.gamma)
+
+
 def learning_rate_schedule(cfg: OptimConfig, total_steps: int):
     """Linear warm-up to lr over `warmup_steps`, then x gamma at each milestone (MultiStepLR);
     milestones are cfg.milestones plus cfg.milestone_fractions of `total_steps`."""
-    milestones = schedules.resolve_milestones(cfg.milestones, cfg.milestone_fractions, total_steps)
-    return schedules.warmup_multistep(cfg.lr, cfg.warmup_steps, milestones, cfg.gamma)
+    return schedule_from(schedule_values(cfg, total_steps))
 
 
-def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransformation:
-    """AdamW (torch defaults eps 1e-8) on the params only; the codebook is never optimised."""
+def schedule_from(values: dict):
+    """step -> learning rate for `schedule_values` (arrays, traced ones included)."""
+    return partial(schedules.warmup_multistep_rate, **values)
+
+
+def make_optimizer(
+    cfg: OptimConfig, total_steps: int, schedule=None
+) -> optax.GradientTransformation:
+    """AdamW (torch defaults eps 1e-8) on the params only; the codebook is never optimised.
+    `schedule` replaces cfg's learning-rate schedule (the same optimiser state either way)."""
     return optax.adamw(
-        learning_rate_schedule(cfg, total_steps), b1=cfg.b1, b2=cfg.b2, eps=1e-8,
-        weight_decay=cfg.weight_decay,
+        learning_rate_schedule(cfg, total_steps) if schedule is None else schedule,
+        b1=cfg.b1, b2=cfg.b2, eps=1e-8, weight_decay=cfg.weight_decay,
     )
 
 
@@ -56,16 +70,17 @@ def init_state(
     model: VQVAE, tx: optax.GradientTransformation, seed: int, window: int
 ) -> TrainState:
     """Fresh state; the codebook is uninitialised until the first training batch. Built by one
-    compiled program (op-by-op it leaves hundreds of MB of the host allocator's memory behind)."""
-
-    def fresh() -> TrainState:
-        x = jnp.zeros((1, window, model.input_dim), jnp.float32)
-        variables = model.init({"params": rng.stream_key(seed, "params")}, x)
-        return TrainState.create(variables["params"], tx, {"codebook": variables["codebook"]})
-
-    return jax.jit(fresh)()
+    compiled program (op-by-op it leaves hundreds of MB of the host allocator's memory behind),
+    cached on (model, tx, window) with the seed's key as its argument: another seed, or the same
+    `tx` object again, reuses it."""
+    return _fresh_state(rng.stream_key(seed, "params"), model, tx, window)
 
 
+@partial(jax.jit, static_argnums=(1, 2, 3))
+def _fresh_state(key, model: VQVAE, tx: optax.GradientTransformation, window: int) -> TrainState:
+    x = jnp.zeros((1, window, model.input_dim), jnp.float32)
+    variables = model.init({"params": key}, x)
+    return TrainState.create(variables["params"], tx, {"codebook": variables["codebook"]})
 
 
 def train_step(
@@ -75,10 +90,11 @@ def train_step(
     model: VQVAE,
     tx: optax.GradientTransformation,
     loss: LossConfig,
-    seed: int,
+    seed,
     schedule=None,
 ) -> tuple[TrainState, dict]:
-    """One optimisation step on batch {'features': (B, T, D) normalised, 'source': (B,)}."""
+    """One optimisation step on batch {'features': (B, T, D) normalised, 'source': (B,)}.
+    `seed`: an int, or its key (rng.root_key(seed), which may be traced)."""
     x = batch["features"]
     source = batch["source"]
     weights, latent_weights = source_weights(

@@ -23,7 +23,7 @@ def make_clips(n, source, frames=(70, 130), dim=5, seed=0):
 
 
 def batches(ds, k):
-    it = iter(ds.to_iter_dataset())
+    it = pipelines.iterate(ds)  # the training drivers' iterator
     return [next(it) for _ in range(k)]
 
 
@@ -79,6 +79,8 @@ def test_batches_do_not_depend_on_read_order_or_worker_count():
         clips, syn, ratio=(1, 2), batch_size=4, window=8, seed=5, mean=np.zeros(5), std=np.ones(5)
     )
     in_order = [b["features"] for b in batches(ds, 8)]
+    plain = iter(ds.to_iter_dataset(read_options=grain.ReadOptions(num_threads=0)))
+    no_threads = [next(plain)["features"] for _ in range(8)]
     backwards = [ds[k]["features"] for k in reversed(range(8))][::-1]  # random access, any order
     it = iter(
         ds.to_iter_dataset().mp_prefetch(
@@ -89,9 +91,10 @@ def test_batches_do_not_depend_on_read_order_or_worker_count():
         np.array(next(it)["features"]) for _ in range(8)
     ]  # copies: worker memory is released
     it.close()
-    for a, b, c in zip(in_order, backwards, two_workers):
+    for a, b, c, d in zip(in_order, backwards, two_workers, no_threads):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
+        np.testing.assert_array_equal(a, d)
     assert len({a.tobytes() for a in in_order}) == 8
 
 
@@ -100,15 +103,35 @@ def test_iterator_state_resumes_at_the_next_batch():
     ds = pipelines.training_batches(
         clips, None, batch_size=4, window=8, seed=2, mean=np.zeros(5), std=np.ones(5)
     )
-    it = iter(ds.to_iter_dataset())
+    it = pipelines.iterate(ds)
     for _ in range(3):
         next(it)
     state = it.get_state()
     expected = [next(it)["features"] for _ in range(2)]
-    resumed = iter(ds.to_iter_dataset())
+    resumed = pipelines.iterate(ds)
     resumed.set_state(state)
     for e in expected:
         np.testing.assert_array_equal(next(resumed)["features"], e)
+
+
+def test_the_training_iterator_reads_a_bounded_number_of_batches_ahead():
+    import threading
+    import time
+
+    made = []
+    lock = threading.Lock()
+
+    def count(i):
+        with lock:
+            made.append(i)
+        return np.full((4, 8), i, np.float32)
+
+    it = pipelines.iterate(grain.MapDataset.range(10_000).map(count))
+    assert int(next(it)[0, 0]) == 0
+    time.sleep(0.5)  # the reader threads have time to run ahead
+    # grain's defaults would read 500 ahead (8.6 GB at the paper's batch)
+    assert len(made) <= 1 + pipelines.PREFETCH_BATCHES + pipelines.READER_THREADS
+    assert [int(next(it)[0, 0]) for _ in range(20)] == list(range(1, 21))
 
 
 def test_bad_configurations():

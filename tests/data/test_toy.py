@@ -65,12 +65,13 @@ def test_physically_sensible(dataset):
     root, _ = dataset
     result = layout.load_split(root, "all", joints=True)
     groups = layout.read_groups(root)
+    # all clips' frames at once: one compiled shape, not one per clip length
+    lengths = np.asarray(kin.bone_lengths(np.concatenate([c.joints for c in result.clips])))[:, 1:]
+    np.testing.assert_allclose(
+        lengths, np.broadcast_to(topo.TARGET_BONE_LENGTHS[1:], lengths.shape), atol=1e-5
+    )
     for clip in result.clips:
         j, f = clip.joints, clip.features
-        lengths = np.asarray(kin.bone_lengths(j))[:, 1:]
-        np.testing.assert_allclose(
-            lengths, np.broadcast_to(topo.TARGET_BONE_LENGTHS[1:], lengths.shape), atol=1e-5
-        )
         assert abs(j[..., 1].min()) < 1e-5  # on the floor
         contact = f[:, codec.LAYOUT.foot_contact] > 0.5
         feet = j[:, list(topo.FOOT_JOINTS), 1]

@@ -12,7 +12,7 @@ import pytest
 from bmocap_jax.cli.main import main as cli_main
 from bmocap_jax.configs import generator as gc
 from bmocap_jax.configs import tokenizer as tc
-from bmocap_jax.data import toy
+from bmocap_jax.data import pipelines, toy
 from bmocap_jax.errors import BmocapError
 from bmocap_jax.generator.text import HashedTextEncoder
 from bmocap_jax.infra.logging import read_jsonl
@@ -70,7 +70,7 @@ def cfg(k: int, extra=()):
 
 def test_batches_follow_the_token_folder(setup):
     ds, index, _ = driver.training_batches(setup["tokens"]["k32"], setup["features"], cfg(32))
-    batch = next(iter(ds.to_iter_dataset()))
+    batch = next(pipelines.iterate(ds))
     assert batch["tokens"].shape == (4, 51) and batch["text_feature"].shape == (4, 512)
     for row, n in zip(batch["tokens"], batch["length"]):
         assert (

@@ -18,8 +18,8 @@ from bmocap_jax.cli.main import main
 from bmocap_jax.configs import base as config_base
 from bmocap_jax.configs import tokenizer as tc
 from bmocap_jax.data import humanml3d as layout
+from bmocap_jax.data import pipelines, toy
 from bmocap_jax.data import text_tokens as tt
-from bmocap_jax.data import toy
 from bmocap_jax.errors import DataError
 from bmocap_jax.stages import tokenizer as driver
 
@@ -224,7 +224,7 @@ def test_folder_reads_back_into_batches(tokens, data):
     text_features.write_text_features(data, cache_dir, HashedTextEncoder(), progress=False)
     cache, _ = text_features.load_text_features(cache_dir)
     ds = tt.text_token_batches(items, cache, batch_size=4, num_codes=32, seed=0)
-    batch = next(iter(ds.to_iter_dataset()))
+    batch = next(pipelines.iterate(ds))
     assert batch["text_feature"].shape == (4, 512) and batch["tokens"].shape == (4, 51)
     rows, length = np.arange(51)[None, :], batch["length"][:, None]
     assert (batch["tokens"][rows < length] < 32).all()  # codes

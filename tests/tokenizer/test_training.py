@@ -1,6 +1,7 @@
 """Tokenizer training: loss parts, no retracing, bit-identical resume, mixing, init-from."""
 
 import json
+from functools import partial
 
 import chex
 import jax
@@ -10,6 +11,7 @@ import pytest
 
 from bmocap_jax.configs import tokenizer as tc
 from bmocap_jax.data import toy
+from bmocap_jax.infra import sharding
 from bmocap_jax.infra.logging import read_jsonl
 from bmocap_jax.stages import tokenizer as driver
 from bmocap_jax.tokenizer import losses, steps
@@ -65,6 +67,16 @@ def test_learning_rate_schedule_warmup_and_milestones():
     np.testing.assert_allclose(sched(5000), 1e-5, rtol=1e-5)
 
 
+def test_many_milestones_are_padded_and_all_count():
+    optim = tc.OptimConfig(lr=1.0, warmup_steps=0, milestones=(10, 20, 30, 40, 50),
+                           milestone_fractions=(), gamma=0.5)
+    values = steps.schedule_values(optim, 100)
+    assert values["milestones"].shape == (8,)  # padded to a multiple of 4 with unreached steps
+    sched = steps.learning_rate_schedule(optim, 100)
+    for step, rate in ((9, 1.0), (10, 0.5), (35, 0.125), (99, 1 / 32)):
+        assert float(sched(step)) == rate
+
+
 @pytest.mark.parametrize("total", [3_000, 500_000])
 def test_milestone_fraction_scales_with_the_run(total):
     """The paper preset decays at 2/3 of whatever run.steps is (T2M-GPT's 200k of 300k), so a
@@ -104,6 +116,45 @@ def test_train_step_compiles_once_and_codebook_outside_optimizer():
     assert bool(state.collections["codebook"]["quantizer"]["initialized"])
     assert float(metrics["synthetic_share"]) == 0.5
     assert np.isfinite(float(metrics["loss"]))
+
+
+def test_runs_differing_in_seed_steps_or_lr_share_one_program():
+    a = tc.get_config("cpu_small", TINY + ["run.steps=4"])
+    b = tc.get_config("cpu_small", TINY + ["run.steps=9", "run.seed=5", "optim.lr=3e-3",
+                                           "optim.warmup_steps=3", "optim.milestones=[2]"])
+    fn = driver.jitted_step(a, 1)
+    assert driver.jitted_step(b, 1) is fn
+    other_model = tc.get_config("cpu_small", TINY + ["model.num_codes=16"])
+    assert driver.jitted_step(other_model, 1) is not fn
+    model = steps.build_model(b.model, b.quantizer)
+    own = steps.init_state(model, steps.make_optimizer(b.optim, 9), 5, 32)
+    # fresh states: one compiled init for both configs, the seed an argument
+    chex.assert_trees_all_equal(driver.fresh_state(b), own)
+    compiled = steps._fresh_state._cache_size()
+    assert not np.array_equal(driver.fresh_state(a).params["encoder"]["model_0"]["kernel"],
+                              own.params["encoder"]["model_0"]["kernel"])  # seed 123, not 5
+    assert steps._fresh_state._cache_size() == compiled
+    fresh = partial(driver.fresh_state, b)
+    reference = jax.jit(lambda s, x: steps.train_step(  # the schedule and seed compiled in
+        s, x, model=model, tx=steps.make_optimizer(b.optim, 9), loss=b.loss, seed=5,
+        schedule=steps.learning_rate_schedule(b.optim, 9)))
+    rng = np.random.default_rng(1)
+    batches = [{"features": jnp.asarray(rng.normal(size=(4, 32, 263)), jnp.float32),
+                "source": jnp.array([0, 1, 0, 1])} for _ in range(4)]
+    mesh = sharding.make_mesh(1)
+    put = partial(jax.device_put, device=sharding.replicated(mesh))  # as the driver places them
+    shared = put(fresh())
+    programs = fn._cache_size()  # other tests may have run this model already
+    for batch in batches:
+        placed = sharding.put_batch(batch, mesh)
+        fn(put(fresh()), placed, put(driver.run_values(a)))  # another run's values
+        shared, got = fn(shared, placed, put(driver.run_values(b)))
+        own, want = reference(own, batch)
+        np.testing.assert_allclose(got["lr"], want["lr"], rtol=1e-6)
+    assert fn._cache_size() <= programs + 1  # one program for both runs
+    # warm-up 1/3, 2/3, then x 0.2 from the milestone at step 2 on: the fourth step's rate
+    np.testing.assert_allclose(float(got["lr"]), 3e-3 * 0.2, rtol=1e-6)
+    chex.assert_trees_all_close(shared.params, own.params, atol=1e-6)
 
 
 def test_resume_is_bit_identical(toy_root, tmp_path):
