@@ -8,6 +8,7 @@ fold_in(stream_key(seed, 'dropout'), s), so a resumed run draws what an uninterr
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -53,9 +54,14 @@ def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
 def init_state(
     model: gpt.Text2MotionTransformer, tx: optax.GradientTransformation, seed: int
 ) -> TrainState:
-    """Fresh state, built by one compiled program (tokenizer.steps.init_state says why)."""
-    return jax.jit(lambda: TrainState.create(gpt.init_params(model, rng.stream_key(seed, "params")),
-                                             tx))()
+    """Fresh state, built by one compiled program cached on (model, tx) with the seed's key as
+    its argument (tokenizer.steps.init_state says why)."""
+    return _fresh_state(rng.stream_key(seed, "params"), model, tx)
+
+
+@partial(jax.jit, static_argnums=(1, 2))
+def _fresh_state(key, model: gpt.Text2MotionTransformer, tx: optax.GradientTransformation):
+    return TrainState.create(gpt.init_params(model, key), tx)
 
 
 def corrupt_inputs(tokens: Array, key: Array, pkeep: float, num_codes: int) -> Array:

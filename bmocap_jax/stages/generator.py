@@ -64,12 +64,23 @@ def training_batches(tokens: Path, text_features: Path, cfg: GeneratorConfig):
 
 
 @lru_cache(maxsize=4)
+def _optimizer(optim_cfg):
+    """One optimiser object per config: init_state's compiled program is cached on it."""
+    return gsteps.make_optimizer(optim_cfg)
+
+
+def fresh_state(cfg: GeneratorConfig) -> TrainState:
+    """A fresh train state for cfg (params from cfg.run.seed)."""
+    return gsteps.init_state(gsteps.build_model(cfg.model), _optimizer(cfg.optim), cfg.run.seed)
+
+
+@lru_cache(maxsize=4)
 def _jitted_step(model_cfg, optim_cfg, pkeep: float, seed: int, n_dev: int):
     """The jitted, sharded train step, cached on the frozen configs it depends on."""
     step = partial(
         gsteps.train_step,
         model=gsteps.build_model(model_cfg),
-        tx=gsteps.make_optimizer(optim_cfg),
+        tx=_optimizer(optim_cfg),
         seed=seed,
         pkeep=pkeep,
         schedule=gsteps.learning_rate_schedule(optim_cfg),
@@ -78,8 +89,7 @@ def _jitted_step(model_cfg, optim_cfg, pkeep: float, seed: int, n_dev: int):
 
 
 def _abstract_state(cfg: GeneratorConfig, mesh) -> TrainState:
-    model, tx = gsteps.build_model(cfg.model), gsteps.make_optimizer(cfg.optim)
-    shapes = jax.eval_shape(lambda: gsteps.init_state(model, tx, cfg.run.seed))
+    shapes = jax.eval_shape(lambda: fresh_state(cfg))
     return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
 
 
@@ -89,11 +99,7 @@ def pretrained_params(
     """The pretrained params fitted to this run's model: every tensor but the token rows must
     match exactly; the token rows follow `cfg.init.token_rows` unless the tokens are the very
     ones the pretrained model was trained on (then everything loads strictly)."""
-    want = t2mgpt.flat_shapes(
-        gsteps.init_state(
-            gsteps.build_model(cfg.model), gsteps.make_optimizer(cfg.optim), cfg.run.seed
-        ).params
-    )
+    want = t2mgpt.flat_shapes(jax.eval_shape(lambda: fresh_state(cfg)).params)
     have = t2mgpt.flat_shapes(source.params)
     rows = {"trans_base/tok_emb/embedding", "trans_head/head/kernel"}
     wrong = sorted(k for k in set(want) | set(have) if k not in rows and want.get(k) != have.get(k))
@@ -252,9 +258,7 @@ def train(
         iterator.set_state(data_state)
         resumed_from = f"{workdir} step {start}"
     else:
-        state = gsteps.init_state(
-            gsteps.build_model(cfg.model), gsteps.make_optimizer(cfg.optim), cfg.run.seed
-        )
+        state = fresh_state(cfg)
         resumed_from = None
         if init_from is not None:
             params, how = _load_pretrained(Path(init_from), cfg, tokenizer_hash)

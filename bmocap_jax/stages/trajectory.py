@@ -90,9 +90,15 @@ def _checkpoint_tree(state: TrainState, normalizer: Normalizer) -> dict:
     return {"train_state": state, "normalizer": normalizer}
 
 
+@lru_cache(maxsize=4)
+def _optimizer(optim_cfg, total_steps: int):
+    """One optimiser object per config: init_state's compiled program is cached on it."""
+    return steps.make_optimizer(optim_cfg, total_steps)
+
+
 def _abstract_tree(cfg: TrajectoryConfig, mesh) -> dict:
     model = traj.build_model(cfg.model)
-    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
+    tx = _optimizer(cfg.optim, cfg.run.steps)
     shapes = jax.eval_shape(
         lambda: _checkpoint_tree(
             steps.init_state(model, tx, cfg.run.seed, 8), Normalizer.identity(FEATURE_DIM)
@@ -125,7 +131,7 @@ def _jitted_step(model_cfg, loss_cfg, optim_cfg, total_steps: int, seed: int, n_
     step = partial(
         steps.train_step,
         model=traj.build_model(model_cfg),
-        tx=steps.make_optimizer(optim_cfg, total_steps),
+        tx=_optimizer(optim_cfg, total_steps),
         loss=loss_cfg,
         seed=seed,
         schedule=steps.learning_rate_schedule(optim_cfg, total_steps),
@@ -164,7 +170,7 @@ def train(
     n_dev = mesh.size
     repl = sharding.replicated(mesh)
     model = traj.build_model(cfg.model)
-    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
+    tx = _optimizer(cfg.optim, cfg.run.steps)
 
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
     iterator = pipelines.iterate(

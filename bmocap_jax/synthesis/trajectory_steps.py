@@ -6,6 +6,8 @@ what an uninterrupted one draws.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -57,14 +59,16 @@ def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransfor
 def init_state(
     model: traj.TrajectoryTransformer, tx: optax.GradientTransformation, seed: int, window: int
 ) -> TrainState:
-    """Fresh state, built by one compiled program (tokenizer.steps.init_state says why)."""
+    """Fresh state, built by one compiled program cached on (model, tx, window) with the seed's
+    key as its argument (tokenizer.steps.init_state says why)."""
+    return _fresh_state(rng.stream_key(seed, "params"), model, tx, window)
 
-    def fresh() -> TrainState:
-        x = jnp.zeros((1, window, traj.BODY_DIM), jnp.float32)
-        params = model.init({"params": rng.stream_key(seed, "params")}, x)["params"]
-        return TrainState.create(params, tx)
 
-    return jax.jit(fresh)()
+@partial(jax.jit, static_argnums=(1, 2, 3))
+def _fresh_state(key, model: traj.TrajectoryTransformer, tx: optax.GradientTransformation,
+                 window: int) -> TrainState:
+    x = jnp.zeros((1, window, traj.BODY_DIM), jnp.float32)
+    return TrainState.create(model.init({"params": key}, x)["params"], tx)
 
 
 def train_step(
