@@ -178,48 +178,17 @@ def stage_codec(ctx: DemoContext) -> dict:
 
 def stage_figures(ctx: DemoContext) -> dict:
     """A contact sheet of one clip per family (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from bmocap_jax.skeleton import topology as topo
+    from bmocap_jax.viz.render import contact_sheet
 
     result = layout.load_split(ctx.data, "all", joints=True)
     groups = layout.read_groups(ctx.data)
-    seen: dict[str, layout.Clip] = {}
+    seen: dict[str, np.ndarray] = {}
     for clip in result.clips:
-        seen.setdefault(groups.get(clip.id, "clip"), clip)
-    names = sorted(seen)
-    cols = 5
-    fig = plt.figure(figsize=(2.2 * cols, 2.4 * len(names)))
-    for r, name in enumerate(names):
-        joints = seen[name].joints
-        for c in range(cols):
-            ax = fig.add_subplot(len(names), cols, r * cols + c + 1, projection="3d")
-            frame = joints[int(c * (len(joints) - 1) / (cols - 1))]
-            for child in range(1, topo.NUM_JOINTS):
-                parent = topo.PARENTS[child]
-                color = (
-                    "tab:red"
-                    if child in topo.LEFT_JOINTS
-                    else "tab:blue"
-                    if child in topo.RIGHT_JOINTS
-                    else "k"
-                )
-                ax.plot(*[frame[[parent, child], a] for a in (0, 2, 1)], color=color, lw=1)
-            centre = frame[0]
-            ax.set_xlim(centre[0] - 0.9, centre[0] + 0.9)
-            ax.set_ylim(centre[2] - 0.9, centre[2] + 0.9)
-            ax.set_zlim(0, 1.8)
-            ax.set_axis_off()
-            if c == 0:
-                ax.set_title(name, fontsize=8, loc="left")
-    fig.tight_layout()
+        seen.setdefault(groups.get(clip.id, "clip"), clip.joints)
+    fig = contact_sheet({name: seen[name] for name in sorted(seen)})
     path = ctx.path("figures", "families.png")
     with fileio.atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=60, format="png")
-    plt.close(fig)
+        fig.savefig(tmp, format="png")
     return {"families_png": str(path)}
 
 

@@ -91,17 +91,18 @@ def _grid_step(half: float) -> float:
     return 0.25 if half < 1.5 else 0.5
 
 
-def _grid_segments(
-    centre: np.ndarray, half: float, step: float
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Floor grid lines at fixed world positions (multiples of step), cut to the view square."""
+def _grid_lines(centre: np.ndarray, half: float, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Floor grid lines at fixed world positions (multiples of step), cut to the view square, as
+    one polyline (x, y) with NaN breaks between lines: one artist to draw, not one per line."""
     lo, hi = centre - half, centre + half
-    out = []
+    xs, ys = [], []
     for v in np.arange(np.ceil(lo[0] / step) * step, hi[0] + 1e-9, step):
-        out.append((np.array([v, v]), np.array([lo[1], hi[1]])))
+        xs += [v, v, np.nan]
+        ys += [lo[1], hi[1], np.nan]
     for v in np.arange(np.ceil(lo[1] / step) * step, hi[1] + 1e-9, step):
-        out.append((np.array([lo[0], hi[0]]), np.array([v, v])))
-    return out
+        xs += [lo[0], hi[0], np.nan]
+        ys += [v, v, np.nan]
+    return np.asarray(xs, np.float64), np.asarray(ys, np.float64)
 
 
 def _inside(points: np.ndarray, centre: np.ndarray, half: float) -> np.ndarray:
@@ -136,8 +137,8 @@ def plot_pose(
     floor = min(0.0, float(pose[..., 1].min()))
     centre = camera_centres(pose, half)[0]
     if grid:
-        for x, y in _grid_segments(centre, half, _grid_step(half)):
-            ax.plot(x, y, np.full(2, floor), color=GRID_COLOR, linewidth=0.6, zorder=0)
+        x, y = _grid_lines(centre, half, _grid_step(half))
+        ax.plot(x, y, np.full(len(x), floor), color=GRID_COLOR, linewidth=0.6, zorder=0)
     p = to_plot(pose[0])
     for chain, color in zip(topo.KINEMATIC_CHAINS, CHAIN_COLORS):
         ax.plot(
@@ -153,6 +154,24 @@ def plot_pose(
     return ax
 
 
+def contact_sheet(
+    motions: dict[str, np.ndarray], cols: int = 5, *, linewidth: float = 1.2, dpi: int = 60
+) -> Figure:
+    """One row per named motion (T, 22, 3): `cols` poses evenly spaced in time, titled by name on
+    the row's first pose. Returns the Figure (nothing written)."""
+    names = list(motions)
+    fig = Figure(figsize=(2.2 * cols, 2.4 * len(names)), dpi=dpi)
+    FigureCanvasAgg(fig)
+    for r, name in enumerate(names):
+        motion = _check_motion(motions[name], r)
+        for c in range(cols):
+            ax = _new_axes(fig, len(names), cols, r * cols + c + 1)
+            frame = motion[int(c * (len(motion) - 1) / max(cols - 1, 1))]
+            plot_pose(frame, ax, linewidth=linewidth, grid=False, title=name if c == 0 else None)
+    fig.subplots_adjust(left=0.0, right=1.0, bottom=0.0, top=0.97, wspace=0.0, hspace=0.1)
+    return fig
+
+
 @dataclasses.dataclass
 class _Panel:
     ax: object
@@ -163,7 +182,7 @@ class _Panel:
     bones: list
     trace: object  # the whole track, faint
     trail: object  # the track so far
-    grid: list
+    grid: object  # every floor grid line, one polyline
     follows: bool
 
 
@@ -193,10 +212,8 @@ class MotionFigure:
             if panel.follows or frame == 0:
                 trace = _inside(panel.root, centre, self.half)
                 panel.trace.set_data_3d(trace[:, 0], trace[:, 1], np.full(len(trace), panel.floor))
-                segments = _grid_segments(centre, self.half, _grid_step(self.half))
-                for k, line in enumerate(panel.grid):
-                    x, y = segments[k] if k < len(segments) else (np.array([]), np.array([]))
-                    line.set_data_3d(x, y, np.full(len(x), panel.floor))
+                x, y = _grid_lines(centre, self.half, _grid_step(self.half))
+                panel.grid.set_data_3d(x, y, np.full(len(x), panel.floor))
                 _set_view(panel.ax, centre, self.half, panel.floor)
             artists += panel.bones + [panel.trail, panel.trace]
         return artists
@@ -228,15 +245,11 @@ def build_figure(
     fig = Figure(figsize=(panel_size * n, panel_size + (0.35 if caption else 0.0)), dpi=dpi)
     FigureCanvasAgg(fig)
     half = view_half_size(motions)
-    max_grid = 2 * (int(np.ceil(2 * half / _grid_step(half))) + 2)
     panels = []
     for i, motion in enumerate(motions):
         ax = _new_axes(fig, 1, n, i + 1, view)
         centres = camera_centres(motion, half)
-        grid = [
-            ax.plot([], [], [], color=GRID_COLOR, linewidth=0.6, zorder=0)[0]
-            for _ in range(max_grid)
-        ]
+        (grid,) = ax.plot([], [], [], color=GRID_COLOR, linewidth=0.6, zorder=0)
         (trace,) = ax.plot([], [], [], color=TRACE_COLOR, linewidth=0.8, alpha=0.4)
         (trail,) = ax.plot([], [], [], color=TRACE_COLOR, linewidth=1.6)
         bones = [

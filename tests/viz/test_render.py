@@ -9,6 +9,7 @@ from PIL import Image
 from bmocap_jax.cli.main import main
 from bmocap_jax.data import humanml3d as layout
 from bmocap_jax.errors import ConfigError, DataError
+from bmocap_jax.skeleton import topology as topo
 from bmocap_jax.viz import render
 
 
@@ -73,6 +74,31 @@ def test_plot_pose_and_png_frame(tmp_path, walk):
     )
     with Image.open(out) as im:
         assert im.format == "PNG" and im.size == (120, 60)
+
+
+def test_floor_grid_is_one_polyline_of_lines_inside_the_view():
+    centre, half, step = np.array([0.1, -0.3]), 1.0, 0.25
+    x, y = render._grid_lines(centre, half, step)
+    breaks = np.isnan(x)
+    assert (breaks == np.isnan(y)).all() and breaks[2::3].all() and len(x) % 3 == 0
+    # lines at the multiples of step inside the square, in both directions
+    ends = np.stack([x[~breaks], y[~breaks]], -1).reshape(-1, 2, 2)
+    along_y = ends[ends[:, 0, 0] == ends[:, 1, 0]][:, 0, 0]
+    np.testing.assert_allclose(along_y, np.arange(-0.75, 1.1001, 0.25), atol=1e-12)
+    assert len(ends) == len(along_y) + len(np.arange(-1.25, 0.7001, 0.25))
+    assert (np.abs(ends - centre) <= half + 1e-12).all()
+
+
+def test_contact_sheet_rows_columns_and_titles(walk):
+    fig = render.contact_sheet({"walk": walk, "back": walk[::-1]}, cols=3)
+    assert len(fig.axes) == 6
+    assert [ax.get_title() for ax in fig.axes] == ["walk", "", "", "back", "", ""]
+    # each cell holds the five chains of its pose: the first and last frames of the clip
+    chain = list(topo.KINEMATIC_CHAINS[0])
+    first, last = (render.to_plot(walk[i]) for i in (0, -1))
+    np.testing.assert_allclose(fig.axes[0].get_lines()[0].get_data_3d()[0], first[chain, 0])
+    np.testing.assert_allclose(fig.axes[3].get_lines()[0].get_data_3d()[0], last[chain, 0])
+    assert all(len(ax.get_lines()) == 5 for ax in fig.axes)
 
 
 def test_render_cli_joints_and_features(tmp_path, walk, humanml3d_samples):
