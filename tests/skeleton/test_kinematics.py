@@ -1,5 +1,6 @@
 """Forward/inverse kinematics on the HumanML3D skeleton, against the real shared clips."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -42,16 +43,22 @@ def test_released_joints_have_target_bone_lengths(real_joints):
 @pytest.mark.parametrize("hierarchical", [False, True])
 def test_ik_then_fk_is_exact_on_target_skeleton(real_joints, hierarchical):
     frames = topo.rotation_parents(hierarchical)
-    for joints in real_joints.values():
+
+    @jax.jit  # one program per clip length, not one per operation
+    def round_trip(joints):
         root = rot.qbetween(
             kin.forward_from_across(kin.across_vector(joints)), jnp.array([0.0, 0.0, 1.0])
         )
         local = kin.inverse_kinematics(joints, root, frames)
         back = kin.forward_kinematics(local, joints[:, 0], topo.TARGET_OFFSETS, frames)
-        np.testing.assert_allclose(back, joints, atol=2e-5)  # float32 along 5-bone chains
         mats = kin.forward_kinematics_matrices(
             rot.quat_to_matrix(local), joints[:, 0], topo.TARGET_OFFSETS, frames
         )
+        return back, mats
+
+    for joints in real_joints.values():
+        back, mats = round_trip(joints)
+        np.testing.assert_allclose(back, joints, atol=2e-5)  # float32 along 5-bone chains
         np.testing.assert_allclose(mats, joints, atol=2e-5)
 
 
@@ -140,11 +147,8 @@ def test_tree_fk_matches_numpy_on_a_random_hierarchy(seed):
     trans = rng.normal(size=(frames, num, 3))
     for fp in (None, frame_parents):
         want = numpy_tree_fk(q, trans, parents, parents if fp is None else fp)
-        got = np.asarray(
-            kin.tree_forward_kinematics(
-                jnp.asarray(q, jnp.float32), jnp.asarray(trans, jnp.float32), parents, fp
-            )
-        )
+        fk = jax.jit(lambda q, t, fp=fp: kin.tree_forward_kinematics(q, t, parents, fp))
+        got = np.asarray(fk(jnp.asarray(q, jnp.float32), jnp.asarray(trans, jnp.float32)))
         assert got.shape == (frames, num, 3)
         np.testing.assert_allclose(got, want, atol=5e-5)
     # frame parents matter: the two conventions give different joints here
