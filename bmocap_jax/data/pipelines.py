@@ -1,7 +1,7 @@
 """grain pipelines: random training windows (optionally a real:synthetic mixture) and padded
 whole-clip batches for evaluation.
 
-The window pipeline is: source -> seed -> shuffle -> repeat -> random window -> normalise, per
+The window pipeline is: source -> seed -> shuffled epochs -> random window -> normalise, per
 source; sources are mixed by an exact proportional interleave (`MapDataset.mix`), then batched
 with `drop_remainder` so every batch has a static shape. Its iterator state is a small dict
 (checkpointed with the model), so a resumed run continues with the very next batch.
@@ -9,6 +9,8 @@ with `drop_remainder` so every batch has a static shape. Its iterator state is a
 
 from __future__ import annotations
 
+import functools
+import sys
 from collections.abc import Iterator, Sequence
 
 import grain
@@ -111,6 +113,37 @@ def process_batches(
     return elements.batch(batch_size // count, drop_remainder=True).slice(slice(index, None, count))
 
 
+@functools.lru_cache(maxsize=16)
+def epoch_order(seed: int, epoch: int, size: int) -> np.ndarray:
+    """The order of epoch `epoch` of a `size`-element set: a seeded numpy permutation."""
+    return np.random.default_rng((seed, epoch)).permutation(size)
+
+
+class ShuffledEpochs(grain.MapDataset):
+    """The parent's elements repeated without end, each epoch in its own seeded order.
+
+    Instead of grain's `.shuffle().repeat()`: its per-element `index_shuffle` costs more the
+    smaller the set (3.5 ms per element at 14 clips, 0.14 ms at 280, 10 us at 23,000; measured
+    on a 2-core AMD EPYC), while one permutation per epoch costs microseconds."""
+
+    def __init__(self, parent: grain.MapDataset, seed: int):
+        super().__init__(parent)
+        self._seed = int(seed)
+
+    def __len__(self) -> int:
+        return sys.maxsize
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return self.slice(index)
+        size = len(self._parent)
+        epoch, position = divmod(int(index), size)
+        return self._parent[int(epoch_order(self._seed, epoch, size)[position])]
+
+    def __str__(self) -> str:
+        return f"ShuffledEpochs(seed={self._seed})"
+
+
 def window_dataset(
     clips: FeatureClips, window: int, seed: int, mean: np.ndarray, std: np.ndarray
 ) -> grain.MapDataset:
@@ -121,10 +154,7 @@ def window_dataset(
     if short:
         raise DataError(f"clips shorter than the window ({window} frames): {', '.join(short[:5])}")
     return (
-        grain.MapDataset.source(clips)
-        .seed(seed)
-        .shuffle()
-        .repeat()
+        ShuffledEpochs(grain.MapDataset.source(clips).seed(seed), seed)
         .random_map(RandomWindow(window))
         .map(Normalize(np.asarray(mean, np.float32), np.asarray(std, np.float32)))
     )

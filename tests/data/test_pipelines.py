@@ -134,6 +134,17 @@ def test_the_training_iterator_reads_a_bounded_number_of_batches_ahead():
     assert [int(next(it)[0, 0]) for _ in range(20)] == list(range(1, 21))
 
 
+def test_every_epoch_is_a_seeded_permutation_of_the_set():
+    ds = pipelines.ShuffledEpochs(grain.MapDataset.range(7), seed=4)
+    epochs = [[ds[e * 7 + k] for k in range(7)] for e in range(4)]
+    assert all(sorted(e) == list(range(7)) for e in epochs)
+    assert len({tuple(e) for e in epochs}) == 4  # a new order each epoch
+    again = pipelines.ShuffledEpochs(grain.MapDataset.range(7), seed=4)
+    assert [again[k] for k in reversed(range(28))] == [x for e in epochs for x in e][::-1]
+    other = pipelines.ShuffledEpochs(grain.MapDataset.range(7), seed=5)
+    assert [other[k] for k in range(7)] != epochs[0]
+
+
 def test_bad_configurations():
     with pytest.raises(ConfigError):
         pipelines.parse_ratio("2")
