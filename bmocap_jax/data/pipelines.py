@@ -239,7 +239,7 @@ def padded_window_batches(
             f"got {min_window}..{max_window}"
         )
     windows = (
-        grain.MapDataset.source(clips).seed(seed).shuffle().repeat()
+        ShuffledEpochs(grain.MapDataset.source(clips).seed(seed), seed)
         .random_map(RandomPaddedWindow(min_window, max_window, start_probability))
     )
     return process_batches(windows, batch_size, process)

@@ -14,7 +14,7 @@ from typing import Any
 import grain
 import numpy as np
 
-from bmocap_jax.data.pipelines import process_batches
+from bmocap_jax.data.pipelines import ShuffledEpochs, process_batches
 from bmocap_jax.data.text_motion import FPS
 from bmocap_jax.errors import ConfigError, DataError
 
@@ -338,7 +338,7 @@ def text_token_batches(
     feats, _ = resolve_text_features(items, text_features)
     source = TextTokenSource([np.asarray(it.tokens, np.int32) for it in items], feats)
     samples = (
-        grain.MapDataset.source(source).seed(seed).shuffle().repeat()
+        ShuffledEpochs(grain.MapDataset.source(source).seed(seed), seed)
         .random_map(SampleTextTokens(block_size, num_codes))
     )
     return process_batches(samples, batch_size, process)
