@@ -101,21 +101,32 @@ def gaussian_kernel(sigma: float, truncate: float = 4.0) -> np.ndarray:
     return (w / w.sum()).astype(np.float32)
 
 
+SMOOTH_BLOCK = 64  # output frames per band-matrix product in smooth_nearest
+
+
 def smooth_nearest(x: Array, sigma: float, length: Array | int | None = None) -> Array:
     """Gaussian smoothing along axis 0 with 'nearest' boundaries, like scipy's gaussian_filter1d.
 
     With `length`, frames at or after `length` are ignored: the clip's own last valid frame is
     the right boundary, so a padded clip smooths exactly like the clip alone.
+
+    Computed in blocks of SMOOTH_BLOCK output frames, each one product of a constant band matrix
+    (SMOOTH_BLOCK, SMOOTH_BLOCK + 2r) with its input window: a matmul instead of a (T, 2r + 1)
+    gather per frame (10x faster at sigma 20, r = 80; the same sums in another order).
     """
-    weights = jnp.asarray(gaussian_kernel(sigma), x.dtype)
+    weights = gaussian_kernel(sigma)
     radius = (weights.shape[0] - 1) // 2
     n = x.shape[0]
+    block = min(SMOOTH_BLOCK, n)
+    blocks = -(-n // block)
     last = n - 1 if length is None else jnp.asarray(length) - 1
-    idx = jnp.clip(jnp.arange(n)[:, None] + jnp.arange(-radius, radius + 1)[None, :], 0, last)
-    gathered = x[idx]  # (n, 2r+1, ...)
-    return jnp.tensordot(gathered, weights, axes=[[1], [0]]) if x.ndim == 1 else jnp.einsum(
-        "tk...,k->t...", gathered, weights
-    )
+    frames = np.arange(blocks)[:, None] * block + np.arange(-radius, block + radius)[None, :]
+    windows = x[jnp.clip(frames, 0, last)]  # (blocks, block + 2r, ...)
+    band = np.zeros((block, block + 2 * radius), np.float32)
+    for i in range(block):
+        band[i, i : i + 2 * radius + 1] = weights
+    out = jnp.einsum("ij,bj...->bi...", jnp.asarray(band, x.dtype), windows)
+    return out.reshape((blocks * block,) + x.shape[1:])[:n]
 
 
 def _hold_last_valid(joints: Array, length: Array) -> Array:

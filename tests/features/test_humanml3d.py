@@ -208,6 +208,25 @@ def test_smoothing_matches_scipy():
     )
 
 
+def test_smoothing_in_blocks_matches_scipy_across_block_edges():
+    """Longer than several band blocks (and not a multiple of one), padded past its length, 1-D
+    and 3-D: every output frame sees the whole kernel, clamped at the clip's own ends."""
+    from scipy.ndimage import gaussian_filter1d
+
+    n, valid = 3 * codec.SMOOTH_BLOCK + 17, 2 * codec.SMOOTH_BLOCK + 5
+    x = np.random.default_rng(1).normal(size=(n, 3)).astype(np.float32)
+    smoothed = np.asarray(codec.smooth_nearest(jnp.asarray(x), 20.0, length=valid))
+    np.testing.assert_allclose(
+        smoothed[:valid], gaussian_filter1d(x[:valid], 20, axis=0, mode="nearest"), atol=1e-6)
+    np.testing.assert_allclose(
+        codec.smooth_nearest(jnp.asarray(x[:, 0]), 20.0),
+        gaussian_filter1d(x[:, 0], 20, mode="nearest"), atol=1e-6)
+    short = x[:7]  # shorter than the kernel's radius
+    np.testing.assert_allclose(
+        codec.smooth_nearest(jnp.asarray(short), 20.0),
+        gaussian_filter1d(short, 20, axis=0, mode="nearest"), atol=1e-6)
+
+
 def test_encode_compiles_once_per_shape():
     import chex
 

@@ -62,6 +62,39 @@ def test_ik_then_fk_is_exact_on_target_skeleton(real_joints, hierarchical):
         np.testing.assert_allclose(mats, joints, atol=2e-5)
 
 
+@pytest.mark.parametrize("hierarchical", [False, True])
+def test_ik_equals_the_reference_chain_loop(real_joints, hierarchical):
+    """The closed form (local_k = inv(G_frame_parent) G_k) against the reference's loop, which
+    accumulates R along each chain, on real clips with a turning root rotation."""
+    frames = topo.rotation_parents(hierarchical)
+    joints = real_joints["012314"][:40]
+    root = rot.qbetween(kin.forward_from_across(kin.across_vector(joints)),
+                        jnp.array([0.0, 0.0, 1.0]))
+    def qmul(q, r):  # float64 numpy Hamilton product
+        w1, x1, y1, z1 = np.moveaxis(q, -1, 0)
+        w2, x2, y2, z2 = np.moveaxis(r, -1, 0)
+        return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                         w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
+
+    conj = np.array([1.0, -1.0, -1.0, -1.0])
+    glob = np.asarray(kin.global_bone_rotations(joints), np.float64)
+    acc = [np.asarray(root, np.float64)] + [None] * 21
+    loop = [acc[0]] + [None] * 21
+    for k in range(1, 22):
+        loop[k] = qmul(acc[frames[k]] * conj, glob[:, k])
+        acc[k] = qmul(acc[frames[k]], loop[k])
+    frame_rot = np.concatenate([np.asarray(root, np.float64)[:, None], glob[:, 1:]], axis=1)
+    exact = np.concatenate(
+        [frame_rot[:, :1], qmul(frame_rot[:, list(frames[1:])] * conj, glob[:, 1:])], axis=1)
+    local = kin.inverse_kinematics(joints, root, frames)
+    np.testing.assert_allclose(local, exact, atol=1e-6)
+    # the loop's accumulated R_k is G_k times the squared norms of its ancestors: its own
+    # float error doubles with each level (1e-5 at the wrists), the closed form's does not
+    np.testing.assert_allclose(local, np.stack(loop, axis=1), atol=3e-5)
+
+
 def test_fk_identity_gives_rest_pose():
     local = rot.identity_quat((22,))
     joints = np.asarray(kin.forward_kinematics(local, jnp.zeros(3)))

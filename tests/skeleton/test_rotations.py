@@ -51,6 +51,13 @@ def test_matrix_quat_round_trip_all_branches():
     assert same.max() < 2e-6
 
 
+def test_cont6d_is_the_first_two_matrix_columns_bit_for_bit():
+    q = np.random.default_rng(3).normal(size=(500, 4)).astype(np.float32)  # not unit
+    m = np.asarray(rot.quat_to_matrix(q))
+    np.testing.assert_array_equal(
+        rot.quat_to_cont6d(q), np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1))
+
+
 def test_cont6d_round_trip_and_gram_schmidt():
     q = random_quats()
     m = np.asarray(rot.quat_to_matrix(q))
