@@ -46,8 +46,9 @@ STAGES = (
     (pipeline, "evolve", "evolution (incl. prior checks)"),
     (pipeline, "pair_population", "pairing + lineage"),
     (pipeline, "source_lineage", "pairing + lineage"),
-    (interpolation, "interpolate_pairs", "motions: IK + SLERP + FK"),
+    (interpolation, "interpolate_pairs", "motions: IK + SLERP + FK"),  # (before block_features)
     (interpolation, "ground_each_frame", "motions: grounding"),
+    (pipeline, "block_features", "motions (IK + SLERP + FK, grounding) + feature encoding"),
     (pipeline, "features_with_trajectory", "trajectory"),
     (pipeline, "encode_motions", "feature encoding (263-dim)"),
     (codec, "decode", "decode features -> new_joints"),

@@ -170,45 +170,59 @@ def write_many(files: Iterable[tuple[str | os.PathLike, bytes]]) -> None:
     """Write many files, each atomically as `write_bytes` does (same modes, same errors), with
     each folder checked and created once and the umask read once: for thousands of small files
     (a synthesis shard's clips) the per-file checks cost more than the writing."""
-    folders: set[Path] = set()
+    folders: set[str] = set()
     new_mode = 0o666 & ~current_umask()
     for path, data in files:
-        path = Path(path)
-        if path.parent not in folders:
-            _check_writable_target(path)
+        target = os.fspath(path)
+        folder = os.path.dirname(target)
+        if folder not in folders:
+            _check_writable_target(Path(target))
             try:
-                path.parent.mkdir(parents=True, exist_ok=True)
+                Path(folder or ".").mkdir(parents=True, exist_ok=True)
             except OSError as exc:
-                raise DataError(f"{path}: cannot write it ({_where(exc, path)})") from exc
-            folders.add(path.parent)
-        _write_one(path, data, new_mode)
+                raise DataError(f"{target}: cannot write it ({_where(exc, Path(target))})") from exc
+            folders.add(folder)
+        _write_one(target, data, new_mode)
 
 
-def _write_one(path: Path, data: bytes, new_mode: int) -> None:
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+def _write_one(target: str, data: bytes, new_mode: int) -> None:
+    # plain os calls on str paths: at thousands of small files per shard, pathlib and file
+    # objects cost as much as the writing (0.14 -> 0.09 ms per file)
+    folder, name = os.path.split(target)
+    tmp = os.path.join(folder, f".{name}.{secrets.token_hex(6)}.tmp")
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, new_mode)
         try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
         except BaseException:
-            tmp.unlink(missing_ok=True)
+            os.close(fd)
+            _unlink_quietly(tmp)
             raise
+        os.close(fd)
         try:
-            old = os.stat(path)
-            if stat.S_ISDIR(old.st_mode):
-                raise DataError(f"{path}: is a directory, expected a file path to write")
-            if stat.S_ISREG(old.st_mode):
-                os.chmod(tmp, stat.S_IMODE(old.st_mode))  # an existing file keeps its mode
+            old = os.stat(target)
         except FileNotFoundError:
-            pass
-        os.replace(tmp, path)
+            old = None
+        if old is not None and stat.S_ISDIR(old.st_mode):
+            raise DataError(f"{target}: is a directory, expected a file path to write")
+        if old is not None and stat.S_ISREG(old.st_mode):
+            os.chmod(tmp, stat.S_IMODE(old.st_mode))  # an existing file keeps its mode
+        os.replace(tmp, target)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise DataError(f"{path}: cannot write it ({_where(exc, path)})") from exc
+        _unlink_quietly(tmp)
+        raise DataError(f"{target}: cannot write it ({_where(exc, Path(target))})") from exc
     except DataError:
-        tmp.unlink(missing_ok=True)
+        _unlink_quietly(tmp)
         raise
+
+
+def _unlink_quietly(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
 
 
 def file_sha256(path: str | os.PathLike) -> str:

@@ -10,6 +10,7 @@ import hashlib
 import io
 import json
 import math
+import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -378,7 +379,8 @@ def _write_shard(out: Path, shard: int, sources: list[str], result: dict) -> Non
            for k in ("start_generation", "end_generation", "start_score", "end_score")},
     )
     files[f"{PROVENANCE_DIR}/{shard:05d}.npz"] = buf.getvalue()
-    fileio.write_many((out / rel, data) for rel, data in files.items())
+    root = os.fspath(out)  # str joins: pathlib costs more than the write per small file
+    fileio.write_many((os.path.join(root, rel), data) for rel, data in files.items())
     stats = result["stats"]
     fileio.write_json(
         shard_manifest(out, shard),

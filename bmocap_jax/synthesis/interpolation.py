@@ -71,7 +71,9 @@ def _interpolate_one(
 
 
 @partial(jax.jit, static_argnames=("num_frames", "hierarchical"))
-def _interpolate_batch(start: Array, end: Array, num_frames: int, hierarchical: bool) -> Array:
+def interpolate_block(start: Array, end: Array, num_frames: int, hierarchical: bool) -> Array:
+    """`interpolate_pairs` without the padding: (P, 22, 3) pairs -> (P, num_frames, 22, 3), for
+    callers that fix P themselves (and may call it inside their own jitted program)."""
     p = start.shape[0]
     q = jax.vmap(partial(pose_rotations, hierarchical=hierarchical))(jnp.concatenate([start, end]))
     fn = partial(_interpolate_one, num_frames=num_frames, hierarchical=hierarchical)
@@ -92,7 +94,7 @@ def interpolate_pairs(
     if size > p:
         pad = lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (size - p,) + x.shape[1:])])
         start, end = pad(start), pad(end)
-    return _interpolate_batch(start, end, num_frames, hierarchical)[:p]
+    return interpolate_block(start, end, num_frames, hierarchical)[:p]
 
 
 @jax.jit

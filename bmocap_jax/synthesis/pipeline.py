@@ -8,8 +8,10 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from functools import partial
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from bmocap_jax import rng
@@ -164,16 +166,27 @@ def features_with_trajectory(
     return encode_motions(np.asarray(full)[:p], mode)
 
 
+@partial(jax.jit, static_argnames=("frames", "hierarchical", "ground", "mode"))
+def block_features(start, end, frames: int, hierarchical: bool, ground: bool, mode: str):
+    """Pose pairs (P, 22, 3) -> their motions' features (P, frames-1, 263) in one compiled
+    program: IK + SLERP + FK, grounding (with `ground`) and the 263-dim encoding (1.3x faster
+    than the three programs one after the other, equal to float32 rounding). Every block of
+    every shard runs this one program, so a motion's bits do not depend on its shard."""
+    motions = interpolation.interpolate_block(start, end, frames, hierarchical)
+    if ground:
+        motions = interpolation.ground_each_frame(motions)
+    lengths = jnp.full((motions.shape[0],), frames, jnp.int32)
+    return codec.encode_batch(motions, lengths, mode=mode)[0]
+
+
 def motion_block(start, end, params: SynthesisParams, recover: RecoverFn | None):
     """At most MOTION_BLOCK pose pairs -> (features (P, T-1, 263), new_joints (P, T-1, 22, 3)).
     Every call computes a full block (padded), so a motion's bits never depend on its shard."""
     p = start.shape[0]
-    start = _pad_batch(np.asarray(start), MOTION_BLOCK)
-    end = _pad_batch(np.asarray(end), MOTION_BLOCK)
-    motions = interpolation.interpolate_pairs(start, end, params.frames, params.hierarchical)
-    if params.height == "ground":
-        motions = interpolation.ground_each_frame(motions)
-    features = encode_motions(np.asarray(motions), params.mode)
+    start = _pad_batch(np.asarray(start, np.float32), MOTION_BLOCK)
+    end = _pad_batch(np.asarray(end, np.float32), MOTION_BLOCK)
+    features = np.asarray(block_features(start, end, params.frames, params.hierarchical,
+                                         params.height == "ground", params.mode))
     features = features_with_trajectory(
         features, recover, params.mode, params.height, params.max_stance_speed
     )

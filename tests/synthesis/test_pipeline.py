@@ -184,3 +184,23 @@ def test_knees_calibrated_on_the_source_clips(source, prior, tmp_path, capsys):
     np.testing.assert_allclose(config["knee_offset_deg"], own, atol=1e-3)
     assert config["check_mode"] == "calibrated"
     assert "knee calibration from the source clips" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("ground", [True, False])
+def test_block_features_is_the_three_steps_in_one_program(source, ground):
+    """One compiled program for a block gives interpolate -> ground -> encode (to the last bit
+    where XLA fuses the two alike; a float32 ulp where it does not)."""
+    from bmocap_jax.synthesis import interpolation
+
+    joints = layout.load_joints(source, layout.read_split(source, "all")[0])
+    start = np.repeat(joints[:1], pipeline.MOTION_BLOCK, axis=0).astype(np.float32)
+    end = joints[np.arange(pipeline.MOTION_BLOCK) % len(joints)].astype(np.float32)
+    params = pipeline.SynthesisParams()
+    fused = np.asarray(pipeline.block_features(
+        start, end, params.frames, params.hierarchical, ground, params.mode))
+    motions = interpolation.interpolate_pairs(start, end, params.frames, params.hierarchical)
+    if ground:
+        motions = interpolation.ground_each_frame(motions)
+    steps = pipeline.encode_motions(np.asarray(motions), params.mode)
+    assert fused.shape == (pipeline.MOTION_BLOCK, params.frames - 1, codec.FEATURE_DIM)
+    np.testing.assert_allclose(fused, steps, rtol=1e-6, atol=1e-6)
