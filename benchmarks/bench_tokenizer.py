@@ -4,7 +4,9 @@
 
 The `paper` widths (width = code dim = 512, depth 3, K = 2048, 19.4 M parameters); a train step
 is forward + smooth-L1 reconstruction + 0.5 x ric term + 0.02 x commitment, backward and AdamW
-(2e-4, betas 0.9/0.99), on one batch of 32 windows of 64 frames. The PyTorch side is the torch
+(2e-4, betas 0.9/0.99), on one batch of 32 windows of 64 frames. The JAX side is what
+`bmocap tokenizer train` runs: `stages.tokenizer.compiled_step` (compiled before the train state
+exists, the compiler's freed heap handed back) on `fresh_state`. The PyTorch side is the torch
 module written for the parity tests (tests/torch_reference/t2mgpt.py), run with 2 intra-op
 threads (T2M-GPT's own code measured 0.70 s per step on this kind of machine). Each framework
 runs in its own process so peak memory (max RSS) is its own. Prints one Markdown table.
@@ -38,32 +40,37 @@ def _median_time(fn, iters: int, warmup: int = 2) -> float:
 
 
 def worker_jax(args) -> dict:
-    from functools import partial
-
     import jax
-    import jax.numpy as jnp
+    import numpy as np
 
     from bmocap_jax.configs import tokenizer as tc
+    from bmocap_jax.infra import host_memory, sharding
+    from bmocap_jax.stages import tokenizer as driver
     from bmocap_jax.tokenizer import steps
 
-    cfg = tc.apply_overrides(tc.PAPER, [f"model.num_codes={args.codes}"])
-    model = steps.build_model(cfg.model, cfg.quantizer)
-    tx = steps.make_optimizer(cfg.optim, cfg.run.steps)
-    state = steps.init_state(model, tx, 0, args.window)
-    step = jax.jit(
-        partial(steps.train_step, model=model, tx=tx, loss=cfg.loss, seed=0), donate_argnums=0
-    )
-    batch = {"features": jax.random.normal(jax.random.key(1), (args.batch, args.window, 263)),
-             "source": jnp.zeros((args.batch,), jnp.int32)}
+    # what `bmocap tokenizer train` runs: the step compiled before the state exists
+    cfg = tc.apply_overrides(tc.PAPER, [f"model.num_codes={args.codes}",
+                                        f"data.batch_size={args.batch}",
+                                        f"data.window={args.window}"])
+    mesh = sharding.training_mesh(1, args.batch)
+    step = driver.compiled_step(cfg, mesh)
+    state = jax.block_until_ready(
+        jax.device_put(driver.fresh_state(cfg), sharding.replicated(mesh)))
+    host_memory.release_free_memory()
+    run = sharding.put_replicated(driver.run_values(cfg), mesh)
+    noise = np.random.default_rng(1).standard_normal((args.batch, args.window, 263), np.float32)
+    batch = sharding.put_batch({"features": noise, "source": np.zeros((args.batch,), np.int32)},
+                               mesh)
     holder = {"state": state}
 
     def run_step():
-        holder["state"], metrics = step(holder["state"], batch)
+        holder["state"], metrics = step(holder["state"], batch, run)
         jax.block_until_ready(metrics["loss"])
 
     t_step = _median_time(run_step, args.iters)
+    model = steps.build_model(cfg.model, cfg.quantizer)
     variables = holder["state"].variables()
-    x = jax.random.normal(jax.random.key(2), (32, 196, 263))
+    x = np.random.default_rng(2).standard_normal((32, 196, 263), np.float32)
     t_enc = _median_time(
         lambda: jax.block_until_ready(steps.encode(variables, x, None, model)), args.iters
     )

@@ -20,7 +20,7 @@ from bmocap_jax.data.sources import FeatureClips
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.humanml3d import LAYOUT
 from bmocap_jax.features.normalization import Normalizer
-from bmocap_jax.infra import checkpointing, distributed, loop, sharding
+from bmocap_jax.infra import checkpointing, distributed, host_memory, loop, sharding
 from bmocap_jax.infra.logging import run_metadata, truncate_jsonl
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.tokenizer import steps
@@ -216,6 +216,24 @@ def fresh_state(cfg: TokenizerConfig) -> TrainState:
                             cfg.data.window)
 
 
+def compiled_step(cfg: TokenizerConfig, mesh):
+    """`jitted_step` compiled ahead of time for cfg's batch on `mesh`, then the compiler's freed
+    memory handed back (`host_memory`): built before the train state exists, the compiler's
+    peak and the state's do not add up (at paper widths, 32 x 64 on a CPU: 994 -> 844 MB).
+    Compiling again for the same config and mesh in one process is a cache hit."""
+    state = jax.eval_shape(lambda: fresh_state(cfg))
+    batch = {
+        "features": jax.ShapeDtypeStruct(
+            (cfg.data.batch_size, cfg.data.window, cfg.model.input_dim), np.float32),
+        "source": jax.ShapeDtypeStruct((cfg.data.batch_size,), np.int32),
+    }
+    run = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
+                       run_values(cfg))
+    compiled = jitted_step(cfg, mesh.size).lower(state, batch, run).compile()
+    host_memory.release_free_memory()
+    return compiled
+
+
 @lru_cache(maxsize=4)
 def _jitted_step(model_cfg, quantizer_cfg, loss_cfg, optim_cfg, n_dev: int):
     """Cached on the frozen configs the program depends on: training the same model again in
@@ -260,8 +278,8 @@ def train(
             print(f"tokenizer data: {message}", file=sys.stderr)
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = sharding.training_mesh(cfg.run.devices, cfg.data.batch_size)
-    n_dev = mesh.size
     repl = sharding.replicated(mesh)
+    step_fn = compiled_step(cfg, mesh)  # before the state exists (compiled_step says why)
 
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
     start = ckpt.latest_step()
@@ -296,6 +314,8 @@ def train(
         iterator.set_state(data_state)
     state = jax.device_put(state, repl)
     normalizer = jax.device_put(normalizer, repl)  # saved with the state, on the same mesh
+    jax.block_until_ready(state)
+    host_memory.release_free_memory()  # what building or restoring the state left behind
     run = run_metadata(
         {
             "tokenizer": config_base.to_dict(cfg),
@@ -311,7 +331,6 @@ def train(
         )
         truncate_jsonl(workdir / LOG, start)
 
-    step_fn = jitted_step(cfg, n_dev)
     config_dict = config_base.to_dict(cfg)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
     state, last = loop.run_steps(
