@@ -8,7 +8,8 @@ cached (key/value) sampler vs a naive sampler that recomputes the whole prefix a
    (END = K at each row's length, PAD = K + 1 after it): corruption (pkeep 0.5), forward with
    dropout, the per-sample mean cross-entropy over the tokens and END
    (generator.steps.sequence_loss), backward and AdamW (1e-4, betas 0.5/0.9, weight decay 1e-6).
-   JAX: stages.generator._jitted_step on a state from generator.steps.init_state. PyTorch: the
+   JAX: what `bmocap generator train` runs, stages.generator.compiled_step (compiled before the
+   state exists) on stages.generator.fresh_state. PyTorch: the
    torch transformer written for the parity tests (tests/torch_reference/t2mgpt.py), the same
    loss and torch.optim.AdamW, with as many intra-op threads as this process may use. Each runs
    in its own process, so its peak memory (max RSS) is its own.
@@ -103,19 +104,20 @@ def worker_jax(args) -> dict:
     import jax
 
     from bmocap_jax.configs import generator as gc
-    from bmocap_jax.generator import steps as gsteps
-    from bmocap_jax.infra import sharding
+    from bmocap_jax.infra import loop, sharding
     from bmocap_jax.infra.state import count_params
-    from bmocap_jax.stages.generator import _jitted_step
+    from bmocap_jax.stages import generator as driver
 
+    # what `bmocap generator train` runs: the step compiled before the state exists
     s = train_sizes(args)
-    cfg = dataclasses.replace(gc.PAPER, model=gc.ModelConfig(**s))
-    model = gsteps.build_model(cfg.model)
-    tx = gsteps.make_optimizer(cfg.optim)
+    cfg = dataclasses.replace(gc.PAPER, model=gc.ModelConfig(**s),
+                              data=dataclasses.replace(gc.PAPER.data, batch_size=args.batch))
     mesh = sharding.make_mesh(1)
-    state = sharding.put_replicated(gsteps.init_state(model, tx, cfg.run.seed), mesh)
+    t0 = time.perf_counter()
+    step = driver.compiled_step(cfg, mesh)
+    compile_s = time.perf_counter() - t0
+    state = loop.state_ready(sharding.put_replicated(driver.fresh_state(cfg), mesh))
     n_params = count_params(state.params)
-    step = _jitted_step(cfg.model, cfg.optim, cfg.data.pkeep, cfg.run.seed, 1)
     batch = sharding.put_batch(random_batch(s, args.batch), mesh)
     holder = {"state": state}
     losses = []
@@ -126,7 +128,7 @@ def worker_jax(args) -> dict:
 
     first, med = _timed_steps(run_step, args.iters, args.warmup)
     return {
-        "first_s": first,
+        "first_s": compile_s + first,  # compiled ahead, then the first step
         "step_s": med,
         "params": n_params,
         "loss0": losses[0],

@@ -175,6 +175,12 @@ def main() -> None:
         f"dataset: finalize reads at most {synth.PHYSICS_CLIPS:,} clips of each set): "
         f"{frames / (staged / n - fixed):,.0f} frames/s"
     )
+    steady = frames / (staged / n - fixed)
+    print(
+        f"projected 64x HumanML3D ({64 * HUMANML3D_FRAMES / 1e6:,.0f}M frames) at that rate: "
+        f"{64 * HUMANML3D_FRAMES / steady / 3600:.2f} h (plus a few seconds of fixed costs: "
+        "finalize's bounded read-back, and reading HumanML3D's source joints once)"
+    )
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ import jax
 from jax.sharding import Mesh
 
 from bmocap_jax.errors import ConfigError, DataError
-from bmocap_jax.infra import distributed, sharding
+from bmocap_jax.infra import distributed, host_memory, sharding
 from bmocap_jax.infra.logging import JsonlLogger
 
 
@@ -32,6 +32,24 @@ class BatchSource(Protocol):
     def __next__(self) -> dict: ...
 
     def get_state(self) -> dict: ...
+
+
+def compile_ahead(jitted, *args):
+    """`jitted` compiled for `args` (arrays or jax.ShapeDtypeStruct), then the compiler's freed
+    heap handed back (`host_memory`). Called before a run's train state exists, the compiler's
+    peak memory and the state's do not add up. A second call with the same shapes is a cache hit.
+    (Calling `jitted` itself would compile again: its call cache is not the AOT one.)"""
+    compiled = jitted.lower(*args).compile()
+    host_memory.release_free_memory()
+    return compiled
+
+
+def state_ready(state):
+    """Wait until a freshly built or restored state is computed, then hand back the heap its
+    building left free (`host_memory`): the memory the first step then grows into."""
+    jax.block_until_ready(state)
+    host_memory.release_free_memory()
+    return state
 
 
 def check_steps(steps: int, start: int | None, workdir: Path) -> None:

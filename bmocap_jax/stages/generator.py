@@ -88,6 +88,17 @@ def _jitted_step(model_cfg, optim_cfg, pkeep: float, seed: int, n_dev: int):
     return sharding.jit_train_step(step, sharding.make_mesh(n_dev))
 
 
+def compiled_step(cfg: GeneratorConfig, mesh):
+    """The train step compiled ahead of time for cfg's batch on `mesh` (`loop.compile_ahead`:
+    before the train state exists)."""
+    b, m = cfg.data.batch_size, cfg.model
+    batch = {"text_feature": jax.ShapeDtypeStruct((b, m.clip_dim), np.float32),
+             "tokens": jax.ShapeDtypeStruct((b, m.block_size), np.int32),
+             "length": jax.ShapeDtypeStruct((b,), np.int32)}
+    step = _jitted_step(cfg.model, cfg.optim, cfg.data.pkeep, cfg.run.seed, mesh.size)
+    return loop.compile_ahead(step, jax.eval_shape(lambda: fresh_state(cfg)), batch)
+
+
 def _abstract_state(cfg: GeneratorConfig, mesh) -> TrainState:
     shapes = jax.eval_shape(lambda: fresh_state(cfg))
     return checkpointing.abstract_like(shapes, sharding.replicated(mesh))
@@ -225,7 +236,6 @@ def train(
     workdir, tokens, text_features = Path(workdir), Path(tokens), Path(text_features)
     ds, index, meta = training_batches(tokens, text_features, cfg)
     mesh = sharding.training_mesh(cfg.run.devices, cfg.data.batch_size)
-    n_dev = mesh.size
     if validate is not None and jax.process_count() > 1:
         raise ConfigError(
             f"validation (--val-data) runs in one process, this run has {jax.process_count()}: "
@@ -239,6 +249,7 @@ def train(
         "text_encoder": meta.get("encoder", {}).get("fingerprint"),
     }
     iterator = pipelines.iterate(ds)
+    step_fn = compiled_step(cfg, mesh)  # before the state exists (loop.compile_ahead)
     ckpt = checkpointing.Checkpointer(workdir / CHECKPOINTS, max_to_keep=2)
     start = ckpt.latest_step()
     if start is not None:
@@ -265,7 +276,7 @@ def train(
             state = state.replace(params=params)
             resumed_from = f"init from {init_from} ({how})"
         start = 0
-    state = jax.device_put(state, sharding.replicated(mesh))
+    state = loop.state_ready(jax.device_put(state, sharding.replicated(mesh)))
     if distributed.is_primary():
         write_run_metadata(
             workdir,
@@ -278,7 +289,6 @@ def train(
             cfg.run.seed,
         )
         truncate_jsonl(workdir / LOG, start)
-    step_fn = _jitted_step(cfg.model, cfg.optim, cfg.data.pkeep, cfg.run.seed, n_dev)
     end = cfg.run.steps if max_steps is None else min(cfg.run.steps, max_steps)
     best = evaluate = None
     if validate is not None:

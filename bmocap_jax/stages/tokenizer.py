@@ -20,7 +20,7 @@ from bmocap_jax.data.sources import FeatureClips
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.features.humanml3d import LAYOUT
 from bmocap_jax.features.normalization import Normalizer
-from bmocap_jax.infra import checkpointing, distributed, host_memory, loop, sharding
+from bmocap_jax.infra import checkpointing, distributed, loop, sharding
 from bmocap_jax.infra.logging import run_metadata, truncate_jsonl
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.tokenizer import steps
@@ -217,11 +217,8 @@ def fresh_state(cfg: TokenizerConfig) -> TrainState:
 
 
 def compiled_step(cfg: TokenizerConfig, mesh):
-    """`jitted_step` compiled ahead of time for cfg's batch on `mesh`, then the compiler's freed
-    memory handed back (`host_memory`): built before the train state exists, the compiler's
-    peak and the state's do not add up (at paper widths, 32 x 64 on a CPU: 994 -> 844 MB).
-    Compiling again for the same config and mesh in one process is a cache hit."""
-    state = jax.eval_shape(lambda: fresh_state(cfg))
+    """`jitted_step` compiled ahead of time for cfg's batch on `mesh` (`loop.compile_ahead`:
+    before the train state exists; at paper widths, 32 x 64 on a CPU, peak 980 -> 879 MB)."""
     batch = {
         "features": jax.ShapeDtypeStruct(
             (cfg.data.batch_size, cfg.data.window, cfg.model.input_dim), np.float32),
@@ -229,9 +226,8 @@ def compiled_step(cfg: TokenizerConfig, mesh):
     }
     run = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
                        run_values(cfg))
-    compiled = jitted_step(cfg, mesh.size).lower(state, batch, run).compile()
-    host_memory.release_free_memory()
-    return compiled
+    return loop.compile_ahead(jitted_step(cfg, mesh.size),
+                              jax.eval_shape(lambda: fresh_state(cfg)), batch, run)
 
 
 @lru_cache(maxsize=4)
@@ -314,8 +310,7 @@ def train(
         iterator.set_state(data_state)
     state = jax.device_put(state, repl)
     normalizer = jax.device_put(normalizer, repl)  # saved with the state, on the same mesh
-    jax.block_until_ready(state)
-    host_memory.release_free_memory()  # what building or restoring the state left behind
+    state = loop.state_ready(state)
     run = run_metadata(
         {
             "tokenizer": config_base.to_dict(cfg),
