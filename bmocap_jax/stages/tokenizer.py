@@ -218,7 +218,7 @@ def fresh_state(cfg: TokenizerConfig) -> TrainState:
 
 def compiled_step(cfg: TokenizerConfig, mesh):
     """`jitted_step` compiled ahead of time for cfg's batch on `mesh` (`loop.compile_ahead`:
-    before the train state exists; at paper widths, 32 x 64 on a CPU, peak 980 -> 879 MB)."""
+    before the train state exists; at paper widths, 32 x 64 on a CPU, peak 1,031 -> 888 MB)."""
     batch = {
         "features": jax.ShapeDtypeStruct(
             (cfg.data.batch_size, cfg.data.window, cfg.model.input_dim), np.float32),
