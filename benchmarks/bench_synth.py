@@ -33,6 +33,7 @@ from bmocap_jax import fileio  # noqa: E402
 from bmocap_jax.data import humanml3d as layout  # noqa: E402
 from bmocap_jax.data import toy  # noqa: E402
 from bmocap_jax.features import humanml3d as codec  # noqa: E402
+from bmocap_jax.features import normalization  # noqa: E402
 from bmocap_jax.stages import pose_prior, synth  # noqa: E402
 from bmocap_jax.synthesis import interpolation, pipeline  # noqa: E402
 
@@ -57,7 +58,9 @@ STAGES = (
     (fileio, "write_many", "write clips (.npy)"),
     (synth, "_file_record", "sha256 of the files"),
     (synth, "finalize", "finalize"),
-    (synth, "group_averaged_stats", "Mean/Std"),
+    (synth, "group_averaged_stats", "Mean/Std"),  # (before the shards held moments)
+    (normalization, "feature_moments", "feature moments for Mean/Std"),
+    (normalization, "merge_moments", "Mean/Std from the shards' moments"),
     (synth, "physics_comparison", "physics comparison"),
 )
 FIXED = ("load source clips", "finalize")  # stages that do not grow with the motions written

@@ -69,8 +69,47 @@ def group_averaged_stats(
     if mask is not None:
         x = x[np.asarray(mask, bool)]
     x = x.reshape(-1, x.shape[-1])
-    mean = x.mean(axis=0)
-    std = x.std(axis=0)
+    return _group_averaged(x.mean(axis=0), x.std(axis=0))
+
+
+def feature_moments(features: np.ndarray) -> dict:
+    """{'count', 'mean', 'm2'} of the rows of (..., D) features (float64; m2 = sum of squared
+    deviations): a part of a dataset's statistics, merged with `merge_moments`."""
+    x = np.asarray(features).reshape(-1, np.shape(features)[-1])
+    mean = x.sum(axis=0, dtype=np.float64) / max(len(x), 1)
+    m2 = np.zeros(x.shape[-1])
+    for start in range(0, len(x), 4096):  # float64 deviations, a cache-sized block at a time
+        d = x[start : start + 4096].astype(np.float64) - mean
+        m2 += np.einsum("ij,ij->j", d, d)
+    return {"count": int(x.shape[0]), "mean": mean, "m2": m2}
+
+
+def merge_moments(parts) -> dict:
+    """The moments of the union of the parts (Chan et al.'s pairwise update, in the given order)."""
+    parts = list(parts)
+    mean = np.zeros_like(np.asarray(parts[0]["mean"], np.float64))
+    count, m2 = 0, np.zeros_like(mean)
+    for part in parts:
+        n = int(part["count"])
+        if n == 0:
+            continue
+        delta = np.asarray(part["mean"], np.float64) - mean
+        total = count + n
+        mean = mean + delta * (n / total)
+        m2 = m2 + np.asarray(part["m2"], np.float64) + delta**2 * (count * n / total)
+        count = total
+    return {"count": count, "mean": mean, "m2": m2}
+
+
+def group_averaged_stats_from_moments(moments: dict) -> tuple[np.ndarray, np.ndarray]:
+    """`group_averaged_stats` of a dataset from its merged `feature_moments`."""
+    count = max(int(moments["count"]), 1)
+    return _group_averaged(np.asarray(moments["mean"], np.float64),
+                           np.sqrt(np.asarray(moments["m2"], np.float64) / count))
+
+
+def _group_averaged(mean: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    std = np.array(std, np.float64)
     for sl in LAYOUT.groups().values():
         std[sl] = std[sl].mean()
     std = np.where(std < 1e-8, 1.0, std)  # constant groups (e.g. all-contact data) stay finite

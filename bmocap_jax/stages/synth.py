@@ -23,7 +23,7 @@ from bmocap_jax.data import humanml3d as layout
 from bmocap_jax.data import pipelines as data_pipelines
 from bmocap_jax.errors import ConfigError, DataError
 from bmocap_jax.evaluation import physics
-from bmocap_jax.features.normalization import group_averaged_stats
+from bmocap_jax.features import normalization
 from bmocap_jax.infra import distributed
 from bmocap_jax.infra.logging import library_versions
 from bmocap_jax.synthesis import coverage as coverage_lib
@@ -395,6 +395,8 @@ def _write_shard(out: Path, shard: int, sources: list[str], result: dict) -> Non
             "candidates": int(stats.candidates.sum()),
             "kept": int(stats.kept.sum()),
             "population_per_generation": stats.total_population.tolist(),
+            "feature_moments": {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in
+                                normalization.feature_moments(result["features"]).items()},
         },
     )
 
@@ -432,9 +434,13 @@ def finalize(
     candidates = sum(m["candidates"] for m in done)
     kept = sum(m["kept"] for m in done)
     per_gen = np.sum([m["population_per_generation"] for m in done], axis=0)
-    sample = ids[:: max(1, len(ids) // 2000)]  # statistics from an even sample of clips
-    feats = np.concatenate([layout.load_features(out, i) for i in sample])
-    mean, std = group_averaged_stats(feats)
+    if all("feature_moments" in m for m in done):  # every clip, merged in shard order
+        moments = normalization.merge_moments(m["feature_moments"] for m in done)
+        mean, std = normalization.group_averaged_stats_from_moments(moments)
+    else:  # shards written before the manifests held moments: an even sample of clips
+        sample = ids[:: max(1, len(ids) // 2000)]
+        feats = np.concatenate([layout.load_features(out, i) for i in sample])
+        mean, std = normalization.group_averaged_stats(feats)
     layout.write_mean_std(out, mean, std)
     rows = len(ids) * (config["synth"]["synthesis"]["frames"] - 1)
     summary.update(

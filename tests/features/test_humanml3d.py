@@ -239,3 +239,20 @@ def test_encode_compiles_once_per_shape():
     fn = jax.jit(run)
     for n in (40, 60, 80):  # lengths change, shapes do not
         fn(jnp.asarray(clip), n)
+
+
+def test_merged_moments_equal_the_statistics_of_the_whole():
+    from bmocap_jax.features import normalization as norm
+
+    rng = np.random.default_rng(4)
+    parts = [rng.normal(loc=3.0, scale=0.1, size=(n, 263)).astype(np.float32)
+             for n in (1, 40, 0, 257)]
+    merged = norm.merge_moments(norm.feature_moments(p) for p in parts)
+    whole = np.concatenate(parts)
+    assert merged["count"] == len(whole)
+    np.testing.assert_allclose(merged["mean"], whole.astype(np.float64).mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(merged["m2"] / len(whole), whole.astype(np.float64).var(axis=0),
+                               rtol=1e-9)
+    for a, b in zip(norm.group_averaged_stats_from_moments(merged),
+                    norm.group_averaged_stats(whole)):
+        np.testing.assert_allclose(a, b, rtol=1e-6)

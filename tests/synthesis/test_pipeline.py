@@ -204,3 +204,18 @@ def test_block_features_is_the_three_steps_in_one_program(source, ground):
     steps = pipeline.encode_motions(np.asarray(motions), params.mode)
     assert fused.shape == (pipeline.MOTION_BLOCK, params.frames - 1, codec.FEATURE_DIM)
     np.testing.assert_allclose(fused, steps, rtol=1e-6, atol=1e-6)
+
+
+def test_mean_std_are_those_of_every_written_clip(source, prior, tmp_path):
+    """Finalize merges the shards' feature moments: the same Mean/Std as computing them over all
+    the clips' files read back."""
+    from bmocap_jax.features.normalization import group_averaged_stats
+
+    out = tmp_path / "synth"
+    summary = synth.synthesize_dataset(source, out, SMALL, prior, progress=False)
+    assert summary["complete"] and summary["shards"] > 1
+    ids = layout.read_split(out, "all")
+    direct = group_averaged_stats(np.concatenate([layout.load_features(out, i) for i in ids]))
+    mean, std = layout.load_mean_std(out)
+    np.testing.assert_allclose(mean, direct[0], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(std, direct[1], rtol=1e-6, atol=1e-7)
