@@ -213,6 +213,7 @@ def encode(joints: Array, mode: str = "reference", length: Array | int | None = 
 
 
 @partial(jax.jit, static_argnames=("mode",))
+@partial(jax.jit, static_argnames=("mode",))
 def encode_batch(joints: Array, lengths: Array, mode: str = "reference") -> tuple[Array, Array]:
     """Padded clips (B, T, 22, 3) with lengths (B,) -> features (B, T-1, 263) and mask (B, T-1)."""
     feats = jax.vmap(lambda j, n: encode(j, mode, n))(joints, lengths)

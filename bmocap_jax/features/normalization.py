@@ -65,11 +65,10 @@ def group_averaged_stats(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mean per dimension and std averaged within each feature group, as HumanML3D computes
     Mean.npy/Std.npy. features (N, D) or (B, T, D) with an optional boolean mask (B, T)."""
-    x = np.asarray(features, np.float64)
+    x = np.asarray(features)
     if mask is not None:
         x = x[np.asarray(mask, bool)]
-    x = x.reshape(-1, x.shape[-1])
-    return _group_averaged(x.mean(axis=0), x.std(axis=0))
+    return group_averaged_stats_from_moments(feature_moments(x))
 
 
 def feature_moments(features: np.ndarray) -> dict:
@@ -103,13 +102,8 @@ def merge_moments(parts) -> dict:
 
 def group_averaged_stats_from_moments(moments: dict) -> tuple[np.ndarray, np.ndarray]:
     """`group_averaged_stats` of a dataset from its merged `feature_moments`."""
-    count = max(int(moments["count"]), 1)
-    return _group_averaged(np.asarray(moments["mean"], np.float64),
-                           np.sqrt(np.asarray(moments["m2"], np.float64) / count))
-
-
-def _group_averaged(mean: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    std = np.array(std, np.float64)
+    mean = np.asarray(moments["mean"], np.float64)
+    std = np.sqrt(np.asarray(moments["m2"], np.float64) / max(int(moments["count"]), 1))
     for sl in LAYOUT.groups().values():
         std[sl] = std[sl].mean()
     std = np.where(std < 1e-8, 1.0, std)  # constant groups (e.g. all-contact data) stay finite

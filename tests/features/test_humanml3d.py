@@ -253,6 +253,12 @@ def test_merged_moments_equal_the_statistics_of_the_whole():
     np.testing.assert_allclose(merged["mean"], whole.astype(np.float64).mean(axis=0), rtol=1e-12)
     np.testing.assert_allclose(merged["m2"] / len(whole), whole.astype(np.float64).var(axis=0),
                                rtol=1e-9)
-    for a, b in zip(norm.group_averaged_stats_from_moments(merged),
-                    norm.group_averaged_stats(whole)):
-        np.testing.assert_allclose(a, b, rtol=1e-6)
+    # HumanML3D's rule, written out: per-dimension mean, std averaged within each feature group
+    from bmocap_jax.features.humanml3d import LAYOUT
+
+    std = whole.astype(np.float64).std(axis=0)
+    for sl in LAYOUT.groups().values():
+        std[sl] = std[sl].mean()
+    mean, got_std = norm.group_averaged_stats_from_moments(merged)
+    np.testing.assert_allclose(mean, whole.astype(np.float64).mean(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(got_std, std, rtol=1e-6)
