@@ -10,6 +10,9 @@ from __future__ import annotations
 import zlib
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.extend.random import threefry2x32_p
 
 STREAMS = (
     "params",
@@ -49,3 +52,30 @@ def stream_key(key_or_seed, name: str, *indices) -> jax.Array:
     for index in indices:
         key = jax.random.fold_in(key, index)
     return key
+
+
+DROPOUT_LEVELS = 1 << 16  # dropout draws are 16-bit: 4 per threefry2x32 call
+
+
+def dropout_mask(key: jax.Array, shape: tuple[int, ...], rate: float) -> tuple[jax.Array, float]:
+    """(keep mask of `shape`, keep probability) for inverted dropout at `rate`.
+
+    Each element gets a 16-bit uniform draw and is dropped when it is below
+    round(rate * 2^16), so the keep probability is 1 - that / 2^16 (0.900006 for rate 0.1):
+    divide by it, not by 1 - rate, and the expectation is exact. The draws are the halves of the
+    words of threefry2x32 at counters (0, i), the hash `jax.random.bits` uses with partitionable
+    threefry; one hash call gives four draws where `jax.random.bernoulli` spends one per element
+    (about 3.5x less work). A pure function of (key, index): the same on any device count.
+    """
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    if data.shape != (2,) or data.dtype != jnp.uint32:
+        raise ValueError(
+            f"dropout_mask needs a threefry2x32 key, got key data {data.dtype}{list(data.shape)}"
+        )
+    threshold = int(round(float(rate) * DROPOUT_LEVELS))
+    size = int(np.prod(shape))
+    words = -(-size // 4)
+    counter = jnp.arange(words, dtype=jnp.uint32)
+    a, b = threefry2x32_p.bind(data[0], data[1], jnp.zeros_like(counter), counter)
+    draws = jnp.stack([a & 0xFFFF, a >> 16, b & 0xFFFF, b >> 16], axis=-1).reshape(-1)[:size]
+    return draws.reshape(shape) >= threshold, 1.0 - threshold / DROPOUT_LEVELS

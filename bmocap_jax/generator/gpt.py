@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bmocap_jax import rng
+
 Array = jax.Array
 
 LN_EPS = 1e-5  # torch.nn.LayerNorm default (Flax's default is 1e-6)
@@ -80,10 +82,48 @@ def sinusoid_table(block_size: int, embed_dim: int) -> np.ndarray:
     return table.astype(np.float32)
 
 
+@jax.custom_vjp
+def _matmul(x: Array, kernel: Array) -> Array:
+    """x (N, in) @ kernel (in, out), with the kernel's gradient x^T g computed from a stored x^T
+    when in < out: XLA:CPU runs (in, N) x (N, out) with the transposed operand read in place at
+    about half the speed of the plain product (1024 x 4096 from N = 408: 39 vs 22 ms on 2 cores).
+    The values are the same products; only the operand layout changes (the paper-width step on
+    2 cores: 4.56 -> 4.28 s)."""
+    return x @ kernel
+
+
+def _matmul_fwd(x, kernel):
+    return x @ kernel, (x, kernel)
+
+
+def _matmul_bwd(res, g):
+    x, kernel = res
+    dx = (g @ kernel.T).astype(x.dtype)
+    if x.shape[1] < kernel.shape[1]:
+        dk = jax.lax.optimization_barrier(x.T) @ g
+    else:
+        dk = x.T @ g
+    return dx, dk.astype(kernel.dtype)
+
+
+_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
+def _dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """nn.Dense's dot_general: the 2-D case through `_matmul`, anything else unchanged."""
+    if lhs.ndim == 2 and rhs.ndim == 2 and dimension_numbers == (((1,), (0,)), ((), ())) \
+            and precision is None and preferred_element_type is None:
+        return _matmul(lhs, rhs)
+    return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision,
+                               preferred_element_type=preferred_element_type)
+
+
 class _FlatDense(nn.Dense):
     """nn.Dense (same parameters) as one 2-D matmul over all leading axes: XLA:CPU computes the
     kernel's gradient much faster as a plain (in, N) x (N, out) product than with the batch and
     time axes both contracted (benchmarks/bench_generator.py)."""
+
+    dot_general: Any = _dot_general
 
     def __call__(self, x: Array) -> Array:
         y = super().__call__(x.reshape(-1, x.shape[-1]))
@@ -103,6 +143,50 @@ def _layer_norm(name: str | None = None, dtype: Any = jnp.float32) -> nn.LayerNo
     """torch's LayerNorm; Flax computes its statistics in float32 whatever `dtype` is."""
     return nn.LayerNorm(epsilon=LN_EPS, use_fast_variance=False, dtype=dtype,
                         param_dtype=jnp.float32, name=name)
+
+
+@jax.custom_vjp
+def stored_gradient(x: Array) -> Array:
+    """Identity whose gradient is computed once and stored, for the residual stream entering each
+    block. Without it XLA:CPU fuses the residual gradient of every later block into each block's
+    backward fusions (their operand count grows 15 -> 256 down the 18 blocks), a cost quadratic
+    in depth (the paper-width step on 2 cores: 4.65 s without it, 4.40 s with it). The backward
+    passes the gradient through a conditional on "all finite", which XLA cannot fuse across or
+    remove; its other branch differs only where the gradient is already infinite (inf -> NaN).
+    Only on the CPU backend: elsewhere it is the plain identity (a GPU conditional would wait on
+    the host)."""
+    return x
+
+
+def _stored_gradient_fwd(x):
+    return x, None
+
+
+def _stored_gradient_bwd(_, g):
+    if jax.default_backend() != "cpu":
+        return (g,)
+    finite = jnp.isfinite(jnp.max(jnp.abs(g)))
+    return (jax.lax.cond(finite, lambda g: g, lambda g: jnp.where(jnp.isfinite(g), g, jnp.nan), g),)
+
+
+stored_gradient.defvjp(_stored_gradient_fwd, _stored_gradient_bwd)
+
+
+class Dropout(nn.Module):
+    """Inverted dropout on the 'dropout' stream with 16-bit draws (rng.dropout_mask): the same
+    contract as nn.Dropout with a quarter of the random-number work (the paper-width train step
+    on 2 cores: 4.95 -> 4.86 s)."""
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: Array, deterministic: bool = True) -> Array:
+        if deterministic or self.rate == 0.0:
+            return x
+        keep, keep_prob = rng.dropout_mask(self.make_rng("dropout"), x.shape, self.rate)
+        if keep_prob == 0.0:
+            return jnp.zeros_like(x)
+        return jnp.where(keep, x / keep_prob, jnp.zeros_like(x))
 
 
 class CausalSelfAttention(nn.Module):
@@ -141,9 +225,9 @@ class CausalSelfAttention(nn.Module):
         att = jnp.einsum("bqhd,bkhd->bhqk", q, keys, preferred_element_type=jnp.float32)
         att = jnp.where(mask[None, None], att * (1.0 / math.sqrt(d)), -jnp.inf)
         att = jax.nn.softmax(att, axis=-1).astype(values.dtype)
-        att = nn.Dropout(self.dropout)(att, deterministic=deterministic)
+        att = Dropout(self.dropout)(att, deterministic=deterministic)
         y = jnp.einsum("bhqk,bkhd->bqhd", att, values).reshape(b, t, e)
-        y = nn.Dropout(self.dropout)(
+        y = Dropout(self.dropout)(
             _dense(e, "proj", dtype=self.dtype)(y), deterministic=deterministic
         )
         return y, cache
@@ -160,6 +244,7 @@ class Block(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, deterministic: bool = True, cache=None, position=None):
+        x = stored_gradient(x)
         a, cache = CausalSelfAttention(
             self.embed_dim, self.n_head, self.dropout, self.dtype, name="attn"
         )(_layer_norm("ln1", self.dtype)(x), deterministic, cache, position)
@@ -170,7 +255,7 @@ class Block(nn.Module):
         m = _dense(self.embed_dim, "mlp_2", dtype=self.dtype)(
             nn.gelu(m, approximate=False)
         )  # torch nn.GELU(): exact erf
-        x = x + nn.Dropout(self.dropout)(m, deterministic=deterministic)
+        x = x + Dropout(self.dropout)(m, deterministic=deterministic)
         return x, cache
 
 

@@ -12,6 +12,7 @@ import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
 from bmocap_jax.errors import ConfigError
+from bmocap_jax.infra.compiler import TRAIN_STEP_OPTIONS
 
 DATA_AXIS = "data"
 
@@ -95,11 +96,13 @@ def put_replicated(tree, mesh: Mesh):
 def jit_train_step(step_fn, mesh: Mesh, replicated_args: int = 0):
     """`step_fn(state, batch, *extra)` jitted for data parallelism over `mesh`: state (donated)
     and the `replicated_args` extra arguments replicated, the batch split on its leading axis;
-    the new state and the metrics come back replicated."""
+    the new state and the metrics come back replicated. Compiled with
+    `compiler.TRAIN_STEP_OPTIONS` (in-place updates without defensive copies)."""
     repl = replicated(mesh)
     return jax.jit(
         step_fn,
         in_shardings=(repl, batch_sharded(mesh, mesh.axis_names[0])) + (repl,) * replicated_args,
         out_shardings=(repl, repl),
         donate_argnums=0,
+        compiler_options=TRAIN_STEP_OPTIONS,
     )

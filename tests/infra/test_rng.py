@@ -87,3 +87,62 @@ def test_array_indices_equal_int_indices():
 def test_stream_key_under_jit_with_traced_index_matches_eager():
     f = jax.jit(lambda step: jax.random.key_data(rng.stream_key(rng.root_key(4), "dropout", step)))
     np.testing.assert_array_equal(np.asarray(f(8)), data(rng.stream_key(4, "dropout", 8)))
+
+
+# ---- dropout_mask: 16-bit draws from threefry2x32 at counters (0, i)
+
+
+def test_dropout_draws_hash_the_counters_as_jax_random_bits_does():
+    """The two words of each threefry2x32 call, xor-ed, are what jax.random.bits returns for
+    the same counters: the mask is built on the library's own hash of (key, index)."""
+    from jax.extend.random import threefry2x32_p
+
+    key = jax.random.key(7)
+    counter = jax.numpy.arange(1000, dtype=np.uint32)
+    k = jax.random.key_data(key)
+    a, b = threefry2x32_p.bind(k[0], k[1], jax.numpy.zeros_like(counter), counter)
+    with jax.threefry_partitionable(True):
+        expected = jax.random.bits(key, (1000,), np.uint32)
+    np.testing.assert_array_equal(np.asarray(a) ^ np.asarray(b), np.asarray(expected))
+    # and the mask's draws are exactly those words cut in four 16-bit halves
+    keep, _ = rng.dropout_mask(key, (4000,), 0.5)
+    halves = np.stack([np.asarray(a) & 0xFFFF, np.asarray(a) >> 16,
+                       np.asarray(b) & 0xFFFF, np.asarray(b) >> 16], -1).reshape(-1)
+    np.testing.assert_array_equal(np.asarray(keep), halves >= 32768)
+
+
+@pytest.mark.parametrize("rate", [0.1, 0.5, 0.9])
+def test_dropout_keeps_the_stated_share_and_states_it_exactly(rate):
+    shape = (64, 51, 100)  # 326,400 draws, not a multiple of 4 per row
+    keep, keep_prob = rng.dropout_mask(jax.random.key(3), shape, rate)
+    assert keep.shape == shape and keep.dtype == np.bool_
+    assert keep_prob == 1.0 - round(rate * 65536) / 65536
+    assert abs(keep_prob - (1.0 - rate)) < 1e-5
+    n = np.prod(shape)
+    share = float(np.mean(np.asarray(keep)))
+    assert abs(share - keep_prob) < 5 * np.sqrt(keep_prob * (1 - keep_prob) / n)
+
+
+def test_dropout_masks_depend_on_the_key_only():
+    k = jax.random.key(11)
+    a, _ = rng.dropout_mask(k, (3, 50), 0.3)
+    b, _ = rng.dropout_mask(k, (3, 50), 0.3)
+    c, _ = rng.dropout_mask(jax.random.fold_in(k, 1), (3, 50), 0.3)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.mean(np.asarray(a) != np.asarray(c)) > 0.2
+    # a mask is a prefix-stable function of the flat index: a longer draw starts with a shorter one
+    long, _ = rng.dropout_mask(k, (301,), 0.3)
+    short, _ = rng.dropout_mask(k, (150,), 0.3)
+    np.testing.assert_array_equal(np.asarray(long)[:150], np.asarray(short))
+
+
+def test_dropout_rates_at_the_ends():
+    keep0, p0 = rng.dropout_mask(jax.random.key(0), (10, 10), 0.0)
+    keep1, p1 = rng.dropout_mask(jax.random.key(0), (10, 10), 1.0)
+    assert p0 == 1.0 and bool(np.all(np.asarray(keep0)))
+    assert p1 == 0.0 and not bool(np.any(np.asarray(keep1)))
+
+
+def test_dropout_mask_rejects_a_key_that_is_not_threefry():
+    with pytest.raises(ValueError, match="threefry2x32"):
+        rng.dropout_mask(jax.random.key(0, impl="rbg"), (4,), 0.1)
