@@ -8,7 +8,8 @@ readers the default analysis cannot order; with it, those copies go. Measured on
 0.56 -> 0.23 s, the generator's paper-width step about 2% faster, the tokenizer's 32 x 64 step and
 its tokenisation about 14% faster. The values computed are the same: only buffer copies change.
 An `xla_cpu_*` option is ignored by the other backends. Passed per program
-(`jax.jit(..., compiler_options=...)`), never through the process-wide XLA_FLAGS.
+(`jax.jit(..., compiler_options=...)`: `sharding.jit_train_step` and the evaluator's donated
+steps), never through the process-wide XLA_FLAGS.
 """
 
 from __future__ import annotations

@@ -28,6 +28,7 @@ from bmocap_jax.evaluation.inference import Evaluator
 from bmocap_jax.features.normalization import Normalizer, group_averaged_stats
 from bmocap_jax.infra import distributed, loop, sharding
 from bmocap_jax.infra.checkpointing import Checkpointer, abstract_like
+from bmocap_jax.infra.compiler import TRAIN_STEP_OPTIONS
 from bmocap_jax.infra.logging import JsonlLogger, write_run_metadata
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.interop.t2m_evaluator import load_evaluator, save_evaluator
@@ -210,14 +211,15 @@ class StepBatches:
 @lru_cache(maxsize=4)
 def _movement_step(settings: training.StepSettings, seed: int):
     step = partial(training.movement_step, settings=settings, seed=seed)
-    return jax.jit(step, donate_argnums=0)
+    return jax.jit(step, donate_argnums=0, compiler_options=TRAIN_STEP_OPTIONS)
 
 
 @lru_cache(maxsize=4)
 def _match_steps(settings: training.StepSettings):
     """(train step, eval forward) of the co-embedding stage."""
     return (
-        jax.jit(partial(training.match_step, settings=settings), donate_argnums=0),
+        jax.jit(partial(training.match_step, settings=settings), donate_argnums=0,
+                compiler_options=TRAIN_STEP_OPTIONS),
         jax.jit(partial(training.match_forward, settings=settings)),
     )
 
