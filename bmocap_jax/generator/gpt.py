@@ -86,9 +86,9 @@ def sinusoid_table(block_size: int, embed_dim: int) -> np.ndarray:
 def _matmul(x: Array, kernel: Array) -> Array:
     """x (N, in) @ kernel (in, out), with the kernel's gradient x^T g computed from a stored x^T
     when in < out: XLA:CPU runs (in, N) x (N, out) with the transposed operand read in place at
-    about half the speed of the plain product (1024 x 4096 from N = 408: 39 vs 22 ms on 2 cores).
-    The values are the same products; only the operand layout changes (the paper-width step on
-    2 cores: 4.56 -> 4.28 s)."""
+    about half the speed of the plain product (1024 x 4096 from N = 408 on a 2-core AMD EPYC:
+    39 vs 22 ms). The values are the same products; only the operand layout changes (the
+    paper-width step there: 4.56 -> 4.28 s)."""
     return x @ kernel
 
 
@@ -150,11 +150,11 @@ def stored_gradient(x: Array) -> Array:
     """Identity whose gradient is computed once and stored, for the residual stream entering each
     block. Without it XLA:CPU fuses the residual gradient of every later block into each block's
     backward fusions (their operand count grows 15 -> 256 down the 18 blocks), a cost quadratic
-    in depth (the paper-width step on 2 cores: 4.65 s without it, 4.40 s with it). The backward
-    passes the gradient through a conditional on "all finite", which XLA cannot fuse across or
-    remove; its other branch differs only where the gradient is already infinite (inf -> NaN).
-    Only on the CPU backend: elsewhere it is the plain identity (a GPU conditional would wait on
-    the host)."""
+    in depth (the paper-width step on a 2-core AMD EPYC: 4.65 s without it, 4.40 s with it).
+    The backward passes the gradient through a conditional on "all finite", which XLA cannot fuse
+    across or remove; its other branch differs only where the gradient is already infinite
+    (inf -> NaN). Only on the CPU backend: elsewhere it is the plain identity (a GPU conditional
+    would wait on the host)."""
     return x
 
 
@@ -175,7 +175,7 @@ stored_gradient.defvjp(_stored_gradient_fwd, _stored_gradient_bwd)
 class Dropout(nn.Module):
     """Inverted dropout on the 'dropout' stream with 16-bit draws (rng.dropout_mask): the same
     contract as nn.Dropout with a quarter of the random-number work (the paper-width train step
-    on 2 cores: 4.95 -> 4.86 s)."""
+    on a 2-core AMD EPYC: 4.95 -> 4.86 s)."""
 
     rate: float
 
