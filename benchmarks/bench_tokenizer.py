@@ -9,7 +9,8 @@ is forward + smooth-L1 reconstruction + 0.5 x ric term + 0.02 x commitment, back
 exists, the compiler's freed heap handed back) on `fresh_state`. The PyTorch side is the torch
 module written for the parity tests (tests/torch_reference/t2mgpt.py), run with 2 intra-op
 threads (T2M-GPT's own code measured 0.70 s per step on this kind of machine). Each framework
-runs in its own process so peak memory (max RSS) is its own. Prints one Markdown table.
+runs in its own process so peak memory (max RSS) is its own, read after the train steps and again
+after the tokenisation. Prints one Markdown table.
 Runtime: about 2 minutes.
 """
 
@@ -25,7 +26,10 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-FLOPS_PER_STEP = 107e9  # counted for this configuration (32 x 64 frames, paper widths)
+# PyTorch's work for this configuration (32 x 64 frames, paper widths); the JAX step does about
+# 5% less (its upsampling convolutions run at the input's resolution), so its figure is
+# PyTorch-equivalent throughput
+FLOPS_PER_STEP = 107e9
 
 
 def _median_time(fn, iters: int, warmup: int = 2) -> float:
@@ -37,6 +41,10 @@ def _median_time(fn, iters: int, warmup: int = 2) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return statistics.median(times)
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def worker_jax(args) -> dict:
@@ -68,6 +76,7 @@ def worker_jax(args) -> dict:
         jax.block_until_ready(metrics["loss"])
 
     t_step = _median_time(run_step, args.iters)
+    train_peak = _peak_rss_mb()
     model = steps.build_model(cfg.model, cfg.quantizer)
     variables = holder["state"].variables()
     x = np.random.default_rng(2).standard_normal((32, 196, 263), np.float32)
@@ -75,7 +84,7 @@ def worker_jax(args) -> dict:
         lambda: jax.block_until_ready(steps.encode(variables, x, None, model)), args.iters
     )
     return {"step_s": t_step, "encode_frames_s": 32 * 196 / t_enc, "devices": str(jax.devices()[0]),
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "train_peak_rss_mb": train_peak, "peak_rss_mb": _peak_rss_mb()}
 
 
 def worker_torch(args) -> dict:
@@ -90,6 +99,7 @@ def worker_torch(args) -> dict:
     step = ref.make_vq_train_step(model)
     x = torch.randn(args.batch, args.window, 263)
     t_step = _median_time(lambda: step(x), args.iters)
+    train_peak = _peak_rss_mb()
     model.eval()
     xe = torch.randn(32, 196, 263)
     with torch.no_grad():
@@ -98,7 +108,8 @@ def worker_torch(args) -> dict:
         "step_s": t_step,
         "encode_frames_s": 32 * 196 / t_enc,
         "threads": torch.get_num_threads(),
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "train_peak_rss_mb": train_peak,
+        "peak_rss_mb": _peak_rss_mb(),
     }
 
 
@@ -148,7 +159,7 @@ def main() -> None:
     )
     flops = FLOPS_PER_STEP * (args.batch / 32) * (args.window / 64)
     print(
-        f"| achieved GFLOP/s | {flops / j['step_s'] / 1e9:.0f} | "
+        f"| achieved GFLOP/s (PyTorch's FLOPs) | {flops / j['step_s'] / 1e9:.0f} | "
         f"{flops / t['step_s'] / 1e9:.0f} | |"
     )
     print(
@@ -156,7 +167,10 @@ def main() -> None:
         f"{t['encode_frames_s']:,.0f} | "
         f"{j['encode_frames_s'] / t['encode_frames_s']:.2f}x |"
     )
-    print(f"| peak memory (max RSS, MB) | {j['peak_rss_mb']:,.0f} | {t['peak_rss_mb']:,.0f} | |")
+    print(f"| peak memory, training (max RSS after the steps, MB) | {j['train_peak_rss_mb']:,.0f} | "
+          f"{t['train_peak_rss_mb']:,.0f} | {j['train_peak_rss_mb'] / t['train_peak_rss_mb']:.2f}x |")
+    print(f"| peak memory, whole run (tokenization included, MB) | {j['peak_rss_mb']:,.0f} | "
+          f"{t['peak_rss_mb']:,.0f} | {j['peak_rss_mb'] / t['peak_rss_mb']:.2f}x |")
 
 
 if __name__ == "__main__":

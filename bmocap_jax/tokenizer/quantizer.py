@@ -58,6 +58,20 @@ def candidate_rows(x: Array, weights: Array, num_codes: int, key: Array) -> Arra
     return jnp.where(n_valid < num_codes, rows + noise, rows)
 
 
+def reset_candidates(flat: Array, weights: Array, num_codes: int, key: Array,
+                     source: str = "batch") -> Array:
+    """(num_codes, D) replacement rows: 'batch' is `candidate_rows` (T2M-GPT's); 'random' draws
+    valid rows at random (with the same small noise)."""
+    if source == "batch":
+        return candidate_rows(flat, weights, num_codes, key)
+    if source != "random":
+        raise ValueError(f"reset_source must be 'batch' or 'random', got {source!r}")
+    p = (weights > 0).astype(flat.dtype)
+    rows = jax.random.choice(key, flat.shape[0], (num_codes,), p=p / jnp.maximum(jnp.sum(p), 1.0))
+    noise = jax.random.normal(jax.random.fold_in(key, 1), (num_codes, flat.shape[1]), flat.dtype)
+    return flat[rows] + noise * (0.01 / jnp.sqrt(flat.shape[1]))
+
+
 def code_histogram(idx: Array, weights: Array, num_codes: int) -> Array:
     return jax.ops.segment_sum(weights, idx, num_segments=num_codes)
 
@@ -137,33 +151,23 @@ class EMAQuantizer(nn.Module):
         out = flat + jax.lax.stop_gradient(q - flat)
         return out.reshape(z.shape).astype(z.dtype), aux
 
-    def _candidates(self, flat: Array, weights: Array) -> Array:
-        key = self.make_rng("quantizer")
-        if self.reset_source == "random":
-            p = (weights > 0).astype(flat.dtype)
-            rows = jax.random.choice(
-                key, flat.shape[0], (self.num_codes,), p=p / jnp.maximum(jnp.sum(p), 1.0)
-            )
-            noise = jax.random.normal(
-                jax.random.fold_in(key, 1), (self.num_codes, flat.shape[1]), flat.dtype
-            )
-            return flat[rows] + noise * (0.01 / jnp.sqrt(flat.shape[1]))
-        if self.reset_source != "batch":
-            raise ValueError(f"reset_source must be 'batch' or 'random', got {self.reset_source!r}")
-        return candidate_rows(flat, weights, self.num_codes, key)
+    def _candidates(self, flat: Array, weights: Array, key: Array | None = None) -> Array:
+        key = self.make_rng("quantizer") if key is None else key
+        return reset_candidates(flat, weights, self.num_codes, key, self.reset_source)
 
     def _maybe_initialize(self, flat: Array, weights: Array) -> None:
-        def fresh():
-            cand = self._candidates(flat, weights)
+        """The first training batch's candidates become the codebook (computed only then)."""
+        key = self.make_rng("quantizer")
+
+        def fresh(flat, weights, key, *_):
+            cand = reset_candidates(flat, weights, self.num_codes, key, self.reset_source)
             return cand, cand, jnp.ones((self.num_codes,), jnp.float32)
 
-        def keep():
-            return self.codewords.value, self.ema_sum.value, self.ema_count.value
+        def keep(flat, weights, key, codewords, ema_sum, ema_count):
+            return codewords, ema_sum, ema_count
 
-        init = self.initialized.value
-        new = fresh()
-        old = keep()
-        cw, es, ec = (jnp.where(init, o, n) for o, n in zip(old, new))
+        state = (self.codewords.value, self.ema_sum.value, self.ema_count.value)
+        cw, es, ec = jax.lax.cond(self.initialized.value, keep, fresh, flat, weights, key, *state)
         self.codewords.value, self.ema_sum.value, self.ema_count.value = cw, es, ec
         self.initialized.value = jnp.ones((), bool)
 

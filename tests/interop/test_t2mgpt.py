@@ -104,6 +104,42 @@ def test_vq_codes_identical_and_decode_close(vq_torch, files):
     )  # a single (T, 263) clip
 
 
+def test_vq_gradients_equal_torch_autograd(vq_torch):
+    """Encoder -> decoder (the quantizer aside) of converted weights: every parameter's gradient
+    of sum(recon * probe) matches torch's autograd (the hand-written convolution backward, the
+    polyphase upsampling convolution and the strided convolution included)."""
+    net = ref.HumanVQVAE(**VQ_TINY)
+    net.load_state_dict(vq_torch.state_dict())
+    x = torch.from_numpy(_motion((3, 32, 263), seed=9))
+    probe = torch.from_numpy(_motion((3, 32, 263), seed=10))
+    net.zero_grad()
+    recon = net.vqvae.decoder(net.vqvae.encoder(x.permute(0, 2, 1))).permute(0, 2, 1)
+    (recon * probe).sum().backward()
+    sd = {k: v.detach().numpy() for k, v in net.state_dict().items()}
+    grads_sd = dict(sd, **{k: p.grad.numpy() for k, p in net.named_parameters()})
+    converted, cfg = t2mgpt.convert_vq_state_dict(sd)
+    want, _ = t2mgpt.convert_vq_state_dict(grads_sd)
+    model = steps.build_model(cfg, tc.QuantizerConfig())
+    params = t2mgpt.vq_variables(converted)["params"]
+
+    def loss(p):
+        out = model.apply({"params": p}, jnp.asarray(x.numpy()),
+                          method=lambda m, v: m.decoder(m.encoder(v)))
+        return jnp.sum(out * jnp.asarray(probe.numpy()))
+
+    got = jax.jit(jax.grad(loss))(params)
+    flat_got = jax.tree_util.tree_flatten_with_path(got)[0]
+    flat_want = dict(jax.tree_util.tree_flatten_with_path(want["params"])[0])
+    assert len(flat_got) == len(flat_want) == len(list(net.parameters()))
+    worst = 0.0
+    for path, g in flat_got:
+        w = np.asarray(flat_want[path])
+        err = float(np.abs(np.asarray(g) - w).max() / np.abs(w).max())
+        worst = max(worst, err)
+        assert err < 1e-4, (jax.tree_util.keystr(path), err)
+    PARITY["vq gradient max rel"] = worst
+
+
 def test_transformer_logits_full_short_and_empty(gpt_torch, files):
     net, clip = gpt_torch
     gpt = t2mgpt.load_transformer(files / "net_best_fid.pth", n_head=4)
