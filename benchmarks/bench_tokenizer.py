@@ -167,10 +167,10 @@ def main() -> None:
         f"{t['encode_frames_s']:,.0f} | "
         f"{j['encode_frames_s'] / t['encode_frames_s']:.2f}x |"
     )
-    print(f"| peak memory, training (max RSS after the steps, MB) | {j['train_peak_rss_mb']:,.0f} | "
-          f"{t['train_peak_rss_mb']:,.0f} | {j['train_peak_rss_mb'] / t['train_peak_rss_mb']:.2f}x |")
-    print(f"| peak memory, whole run (tokenization included, MB) | {j['peak_rss_mb']:,.0f} | "
-          f"{t['peak_rss_mb']:,.0f} | {j['peak_rss_mb'] / t['peak_rss_mb']:.2f}x |")
+    for label, key in (("training (max RSS after the steps, MB)", "train_peak_rss_mb"),
+                       ("whole run (tokenization included, MB)", "peak_rss_mb")):
+        print(f"| peak memory, {label} | {j[key]:,.0f} | {t[key]:,.0f} | "
+              f"{j[key] / t[key]:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -86,7 +86,8 @@ def test_upsampled_conv_equals_nearest_upsampling_then_the_conv(factor):
     want = jax.value_and_grad(loss(plain, True), (0, 1))(variables, x)
     np.testing.assert_allclose(got[0], want[0], rtol=1e-5)
     for g, w in zip(jax.tree.leaves(got[1]), jax.tree.leaves(want[1])):
-        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-5 * float(jnp.abs(w).max()))
+        scale = float(jnp.abs(w).max())
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-5 * scale)
 
 
 def test_upsampled_conv_rejects_other_convolutions():
