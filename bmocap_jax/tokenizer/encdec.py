@@ -75,7 +75,8 @@ def _conv_bwd(stride, padding, dilation, saved, dy):
     x = after(x, dy)
     batch, t_out, out = dy.shape
     taps, width, _ = kernel.shape
-    columns = jnp.dot(dy.reshape(batch * t_out, out), kernel.reshape(taps * width, out).T)
+    columns = jnp.dot(dy.reshape(batch * t_out, out), kernel.reshape(taps * width, out).T,
+                      preferred_element_type=jnp.float32)  # the taps' sum in float32, as a conv
     dx = _columns_to_input(columns.reshape(batch, t_out, taps, width), x.shape[1],
                            stride, padding, dilation)
     _, kernel_vjp = jax.vjp(lambda w: _conv(x, w, stride, padding, dilation), kernel)
