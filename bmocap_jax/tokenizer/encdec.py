@@ -117,12 +117,12 @@ class Conv1d(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        x, kernel, bias = self._cast_params(x)
+        x, kernel, bias = self._params(x)
         padding = (self.padding, self.padding)
-        return conv1d(x, kernel, self.stride, padding, self.dilation) + bias
+        return conv1d(x, kernel.astype(x.dtype), self.stride, padding, self.dilation) + bias
 
-    def _cast_params(self, x: Array) -> tuple[Array, Array, Array]:
-        """x in the compute dtype, and the (k, in, out) kernel and bias cast to it."""
+    def _params(self, x: Array) -> tuple[Array, Array, Array]:
+        """x in the compute dtype, the float32 (k, in, out) kernel, the bias in x's dtype."""
         if self.dtype is not None:
             x = x.astype(self.dtype)
         in_features = x.shape[-1]
@@ -131,7 +131,7 @@ class Conv1d(nn.Module):
         uniform = lambda key, shape: jax.random.uniform(key, shape, jnp.float32, -bound, bound)  # noqa: E731
         kernel = self.param("kernel", uniform, (self.kernel_size, in_features, self.features))
         bias = self.param("bias", uniform, (self.features,))
-        return x, kernel.astype(x.dtype), bias.astype(x.dtype)
+        return x, kernel, bias.astype(x.dtype)
 
 
 class UpsampledConv1d(Conv1d):
@@ -151,12 +151,12 @@ class UpsampledConv1d(Conv1d):
     def __call__(self, x: Array) -> Array:
         if (self.kernel_size, self.padding, self.stride, self.dilation) != (3, 1, 1, 1):
             raise ValueError("UpsampledConv1d is the k3, padding 1, stride 1 convolution only")
-        x, kernel, bias = self._cast_params(x)
+        x, kernel, bias = self._params(x)
         batch, length, _ = x.shape
         phases = []
-        for lo, taps in phase_kernels(kernel, self.factor):
+        for lo, taps in phase_kernels(kernel, self.factor):  # taps summed in float32
             hi = lo + taps.shape[0] - 1  # offsets lo..hi of x: pad -lo before, hi after
-            phases.append(conv1d(x, taps, 1, (-lo, hi), 1))
+            phases.append(conv1d(x, taps.astype(x.dtype), 1, (-lo, hi), 1))
         y = jnp.stack(phases, axis=2).reshape(batch, length * self.factor, -1)
         return y + bias
 
