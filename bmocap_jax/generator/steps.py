@@ -19,7 +19,7 @@ from bmocap_jax import rng
 from bmocap_jax.configs.base import checked_compute_dtype
 from bmocap_jax.configs.generator import ModelConfig, OptimConfig
 from bmocap_jax.generator import gpt
-from bmocap_jax.infra import schedules
+from bmocap_jax.infra import loop, schedules
 from bmocap_jax.infra.state import TrainState
 
 Array = jax.Array
@@ -54,9 +54,9 @@ def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
 def init_state(
     model: gpt.Text2MotionTransformer, tx: optax.GradientTransformation, seed: int
 ) -> TrainState:
-    """Fresh state, built by one compiled program cached on (model, tx) with the seed's key as
-    its argument (tokenizer.steps.init_state says why)."""
-    return _fresh_state(rng.stream_key(seed, "params"), model, tx)
+    """Fresh state, built by one compiled program with the seed's key as its argument
+    (`loop.build_state`; tokenizer.steps.init_state says why)."""
+    return loop.build_state(_fresh_state, rng.stream_key(seed, "params"), model, tx)
 
 
 @partial(jax.jit, static_argnums=(1, 2))

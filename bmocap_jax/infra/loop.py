@@ -8,6 +8,7 @@ import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
+from functools import lru_cache
 from pathlib import Path
 from typing import Protocol
 
@@ -42,6 +43,47 @@ def compile_ahead(jitted, *args):
     compiled = jitted.lower(*args).compile()
     host_memory.release_free_memory()
     return compiled
+
+
+KEEP_PROGRAM_MAX_BYTES = 64 * 2**20
+
+
+def build_state(jitted, key, *static):
+    """`jitted(key, *static)`, a train state's builder with static args after the key.
+
+    Under a trace (jax.eval_shape, jit) it is part of that trace. Otherwise the program is
+    compiled ahead (`compile_ahead`: the compiler's freed heap handed back before it runs). One
+    that builds more than KEEP_PROGRAM_MAX_BYTES of state (a real run, which builds one) is then
+    dropped with jax's caches of it (`jitted.clear_cache()`; at the tokenizer's paper widths
+    60-80 MB of code held for the whole run); smaller ones stay cached for the next key (tests,
+    sweeps, other seeds)."""
+    if isinstance(key, jax.core.Tracer):
+        return jitted(key, *static)
+    if _state_bytes(jitted, _spec(key), *static) <= KEEP_PROGRAM_MAX_BYTES:
+        return _kept_program(jitted, _spec(key), *static)(key)
+    program = _compile_builder(jitted, _spec(key), *static)
+    state = jax.block_until_ready(program(key))
+    del program
+    jitted.clear_cache()
+    host_memory.release_free_memory()
+    return state
+
+
+def _spec(key) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(key.shape, key.dtype)
+
+
+def _compile_builder(jitted, key: jax.ShapeDtypeStruct, *static):
+    return compile_ahead(jitted, key, *static)
+
+
+_kept_program = lru_cache(maxsize=16)(_compile_builder)
+
+
+@lru_cache(maxsize=64)
+def _state_bytes(jitted, key: jax.ShapeDtypeStruct, *static) -> int:
+    shapes = jax.eval_shape(jitted, key, *static)
+    return sum(s.size * s.dtype.itemsize for s in jax.tree.leaves(shapes))
 
 
 def state_ready(state):

@@ -17,6 +17,7 @@ from bmocap_jax.configs.trajectory import LossConfig, ModelConfig, OptimConfig
 from bmocap_jax.errors import ConfigError
 from bmocap_jax.features.humanml3d import LAYOUT
 from bmocap_jax.features.normalization import Normalizer
+from bmocap_jax.infra import loop
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.synthesis import trajectory as traj
 
@@ -59,9 +60,9 @@ def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransfor
 def init_state(
     model: traj.TrajectoryTransformer, tx: optax.GradientTransformation, seed: int, window: int
 ) -> TrainState:
-    """Fresh state, built by one compiled program cached on (model, tx, window) with the seed's
-    key as its argument (tokenizer.steps.init_state says why)."""
-    return _fresh_state(rng.stream_key(seed, "params"), model, tx, window)
+    """Fresh state, built by one compiled program with the seed's key as its argument
+    (`loop.build_state`; tokenizer.steps.init_state says why)."""
+    return loop.build_state(_fresh_state, rng.stream_key(seed, "params"), model, tx, window)
 
 
 @partial(jax.jit, static_argnums=(1, 2, 3))

@@ -151,8 +151,8 @@ class EMAQuantizer(nn.Module):
         out = flat + jax.lax.stop_gradient(q - flat)
         return out.reshape(z.shape).astype(z.dtype), aux
 
-    def _candidates(self, flat: Array, weights: Array, key: Array | None = None) -> Array:
-        key = self.make_rng("quantizer") if key is None else key
+    def _candidates(self, flat: Array, weights: Array) -> Array:
+        key = self.make_rng("quantizer")
         return reset_candidates(flat, weights, self.num_codes, key, self.reset_source)
 
     def _maybe_initialize(self, flat: Array, weights: Array) -> None:

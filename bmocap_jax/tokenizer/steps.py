@@ -7,7 +7,7 @@ resumed run draws exactly what an uninterrupted one draws.
 from __future__ import annotations
 
 import dataclasses
-from functools import lru_cache, partial
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +21,7 @@ from bmocap_jax.configs.tokenizer import (
     OptimConfig,
     QuantizerConfig,
 )
-from bmocap_jax.infra import host_memory, loop, schedules
+from bmocap_jax.infra import loop, schedules
 from bmocap_jax.infra.state import TrainState
 from bmocap_jax.tokenizer.losses import source_weights, vq_loss
 from bmocap_jax.tokenizer.model import VQVAE
@@ -66,50 +66,14 @@ def make_optimizer(
     )
 
 
-KEEP_PROGRAM_MAX_BYTES = 64 * 2**20
-
-
 def init_state(
     model: VQVAE, tx: optax.GradientTransformation, seed: int, window: int
 ) -> TrainState:
     """Fresh state; the codebook is uninitialised until the first training batch. Built by one
-    compiled program (op-by-op it leaves hundreds of MB of the host allocator's memory behind),
-    cached on (model, tx, window) with the seed's key as its argument: another seed, or the same
-    `tx` object again, reuses it.
-
-    Called outside a trace, the program is compiled ahead and the compiler's freed heap handed
-    back before it runs (`loop.compile_ahead`), so the compiler's memory and the new state's
-    never add up. A program that builds more than KEEP_PROGRAM_MAX_BYTES of state (a real run,
-    which builds one) is not kept: it and jax's caches of it go once the state exists (60-80 MB
-    of code at paper widths, for the whole run); smaller ones stay cached (tests, sweeps)."""
-    key = rng.stream_key(seed, "params")
-    if isinstance(key, jax.core.Tracer):  # under jax.eval_shape or jit: part of that trace
-        return _fresh_state(key, model, tx, window)
-    if _state_bytes(model, tx, window) <= KEEP_PROGRAM_MAX_BYTES:
-        return _compiled_fresh_state(model, tx, window)(key)
-    program = _compile_fresh_state(model, tx, window)
-    state = jax.block_until_ready(program(key))
-    del program
-    _fresh_state.clear_cache()
-    host_memory.release_free_memory()
-    return state
-
-
-def _compile_fresh_state(model: VQVAE, tx: optax.GradientTransformation, window: int):
-    return loop.compile_ahead(_fresh_state, _key_shape(), model, tx, window)
-
-
-_compiled_fresh_state = lru_cache(maxsize=8)(_compile_fresh_state)
-
-
-@lru_cache(maxsize=32)
-def _state_bytes(model: VQVAE, tx: optax.GradientTransformation, window: int) -> int:
-    shapes = jax.eval_shape(_fresh_state, _key_shape(), model, tx, window)
-    return sum(s.size * s.dtype.itemsize for s in jax.tree.leaves(shapes))
-
-
-def _key_shape() -> jax.ShapeDtypeStruct:
-    return jax.eval_shape(lambda: rng.stream_key(0, "params"))
+    compiled program (op-by-op it leaves hundreds of MB of the host allocator's memory behind)
+    with the seed's key as its argument, compiled ahead and, for a large state, dropped once the
+    state exists (`loop.build_state`)."""
+    return loop.build_state(_fresh_state, rng.stream_key(seed, "params"), model, tx, window)
 
 
 @partial(jax.jit, static_argnums=(1, 2, 3))

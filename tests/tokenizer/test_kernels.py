@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from bmocap_jax.configs import tokenizer as tc
+from bmocap_jax.infra import loop
 from bmocap_jax.tokenizer import encdec, steps
 
 
@@ -120,13 +121,13 @@ def test_init_state_compiled_ahead_equals_the_traced_program(kept, monkeypatch):
     """The AOT path (outside a trace), program kept or dropped after use, gives the same bits as
     the jitted program, and jax.eval_shape still traces it."""
     if not kept:
-        monkeypatch.setattr(steps, "KEEP_PROGRAM_MAX_BYTES", 0)
+        monkeypatch.setattr(loop, "KEEP_PROGRAM_MAX_BYTES", 0)
     cfg = tc.get_config("cpu_small")
     model = steps.build_model(cfg.model, cfg.quantizer)
     tx = steps.make_optimizer(cfg.optim, 10)
-    steps._compiled_fresh_state.cache_clear()
+    loop._kept_program.cache_clear()
     state = steps.init_state(model, tx, 3, cfg.data.window)
-    assert steps._compiled_fresh_state.cache_info().currsize == int(kept)
+    assert loop._kept_program.cache_info().currsize == int(kept)
     traced = steps._fresh_state(steps.rng.stream_key(3, "params"), model, tx, cfg.data.window)
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(traced)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
